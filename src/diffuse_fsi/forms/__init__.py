@@ -1,0 +1,13 @@
+"""Weak forms of the three sub-problems of Algorithm 1, one module each.
+
+Each module exposes a pure function returning a UFL residual form that is
+*linear in the unknown* of its sub-problem. The same function is evaluated on
+the exact solution to build manufactured forcing (SPEC §3), so a term cannot
+drift between solver and verification.
+"""
+
+from diffuse_fsi.forms.cahn_hilliard import cahn_hilliard_residual
+from diffuse_fsi.forms.elastic_tensor import elastic_tensor_residual
+from diffuse_fsi.forms.navier_stokes import navier_stokes_residual
+
+__all__ = ["cahn_hilliard_residual", "elastic_tensor_residual", "navier_stokes_residual"]

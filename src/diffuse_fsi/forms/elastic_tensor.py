@@ -1,0 +1,58 @@
+"""Transport of the left Cauchy–Green tensor B: paper eq. (m5), weak form
+(diffuse-weak-form), Algorithm 1 "Transport of the left Cauchy–Green
+deformation tensor".
+
+Find B (symmetric d×d, P1 per component) such that for all symmetric A::
+
+    ( G(φ) [ B_t + (v_κ·∇)B − (∇v_κ)B − B(∇v_κ)ᵀ ], A )
+        + ( α(φ) (B − I), A ) + δ_stab ( ∇B, ∇A )            = ⟨f_B, A⟩
+
+with φ = φ_{κ+1} (the fresh Cahn–Hilliard iterate), B_t given by the caller
+(in the half step (B − Bⁿ)/(Δt/2)), and (∇v)_ij = ∂v_i/∂x_j.
+
+SPEC §6.1: the paper writes "+ δ_stab ΔB" on the left, which taken literally is
+anti-diffusion; the intended, diffusive, term is + δ_stab (∇B, ∇A). B has natural
+(homogeneous Neumann) boundary conditions.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import ufl
+
+from diffuse_fsi.materials import MaterialLaws
+
+
+def elastic_tensor_residual(
+    B: Any,
+    A: Any,
+    *,
+    B_t: Any,
+    v: Any,
+    phi: Any,
+    materials: MaterialLaws,
+    delta_stab: Any,
+    dx: ufl.Measure = ufl.dx,
+) -> ufl.Form:
+    """Residual of (m5) with diffusive stabilisation, linear in B.
+
+    Args:
+        B: the unknown (trial function) or the exact field.
+        A: the (symmetric) test function.
+        B_t: the time derivative of B, e.g. ``(B - B_n) / (dt/2)``.
+        v: the velocity v_κ.
+        phi: the phase field φ_{κ+1} at which G and α are evaluated.
+        materials: the material laws.
+        delta_stab: the stabilisation coefficient δ_stab ≥ 0.
+        dx: the cell measure.
+    """
+    d = len(v)
+    I = ufl.Identity(d)  # noqa: E741
+    grad_v = ufl.grad(v)
+    # upper-convected derivative  B_t + (v·∇)B − (∇v)B − B(∇v)ᵀ
+    upper_convected = B_t + ufl.dot(ufl.grad(B), v) - grad_v * B - B * grad_v.T
+    F = materials.G(phi) * ufl.inner(upper_convected, A) * dx
+    F += materials.alpha(phi) * ufl.inner(B - I, A) * dx
+    F += delta_stab * ufl.inner(ufl.grad(B), ufl.grad(A)) * dx
+    return F

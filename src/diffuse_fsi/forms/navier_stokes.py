@@ -1,0 +1,79 @@
+"""Navier–Stokes sub-problem: paper eqs. (m1)–(m2), weak form
+(diffuse-weak-form), Algorithm 1 "Navier–Stokes problem".
+
+Find (v, p) in P2ᵈ × P1 (Taylor–Hood, p ∈ L²₀ where v is prescribed on all of
+∂Ω) such that for all (z, q)::
+
+    ( (ρv)_t, z ) + ( (v_κ·∇)(ρ(φ) v), z ) + ((ρ_F−ρ_S)/2) ( M(φ) (∇m·∇) v, z )
+      + ( 2 μ(φ) D(v), D(z) ) − ( p, ∇·z ) − ( q, ∇·v )
+      + ( G(φ) B, ∇z ) − γ ε ( ∇φ ⊗ ∇φ, ∇z ) − ( ρ(φ) f, z )            = ⟨f_v, z⟩
+
+with φ = φ_{κ+1}, m = m_{κ+1}, B = B_{κ+1} (Picard: the convecting velocity
+v_κ is lagged), (ρv)_t given by the caller (in the half step
+(ρ(φ_{κ+1}) v − ρ(φⁿ) vⁿ)/(Δt/2)), D(v) = ½(∇v + ∇vᵀ). The elastic stress
+∇·(G B) and the capillary stress −γε∇·(∇φ⊗∇φ) are integrated by parts; their
+boundary terms vanish where z = 0. The continuity equation is tested with −q so
+that the saddle-point matrix is symmetric in its pressure blocks.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import ufl
+
+from diffuse_fsi.materials import MaterialLaws
+
+
+def symgrad(v: Any) -> Any:
+    """D(v) = ½ (∇v + ∇vᵀ)."""
+    return ufl.sym(ufl.grad(v))
+
+
+def navier_stokes_residual(
+    v: Any,
+    p: Any,
+    z: Any,
+    q: Any,
+    *,
+    rho_v_t: Any,
+    v_conv: Any,
+    phi: Any,
+    m: Any,
+    B: Any,
+    materials: MaterialLaws,
+    gamma: Any,
+    eps: Any,
+    body_force: Any,
+    dx: ufl.Measure = ufl.dx,
+) -> ufl.Form:
+    """Residual of (m1)–(m2), linear in (v, p).
+
+    Args:
+        v, p: the unknowns (trial functions) or the exact fields.
+        z, q: test functions (velocity, pressure).
+        rho_v_t: the time derivative of ρv.
+        v_conv: the convecting velocity v_κ.
+        phi, m, B: φ_{κ+1}, m_{κ+1}, B_{κ+1}.
+        materials: the material laws.
+        gamma, eps: γ and ε of the capillary stress.
+        body_force: f (acceleration; the force density is ρ(φ) f).
+        dx: the cell measure.
+    """
+    rho = materials.rho(phi)
+    F = ufl.inner(rho_v_t, z) * dx
+    # (v_κ·∇)(ρ v): the gradient of ρv contracted with the convecting velocity
+    F += ufl.inner(ufl.dot(ufl.grad(rho * v), v_conv), z) * dx
+    # ((ρ_F − ρ_S)/2) (M ∇m · ∇) v: the relative mass flux of the two phases
+    F += materials.drho * ufl.inner(ufl.dot(ufl.grad(v), materials.M(phi) * ufl.grad(m)), z) * dx
+    # −∇·(2μ D(v)) + ∇p, and ∇·v = 0
+    F += 2.0 * materials.mu(phi) * ufl.inner(symgrad(v), symgrad(z)) * dx
+    F -= p * ufl.div(z) * dx
+    F -= q * ufl.div(v) * dx
+    # −∇·(G B): elastic stress
+    F += materials.G(phi) * ufl.inner(B, ufl.grad(z)) * dx
+    # + γ ε ∇·(∇φ ⊗ ∇φ) on the left: capillary stress
+    F -= gamma * eps * ufl.inner(ufl.outer(ufl.grad(phi), ufl.grad(phi)), ufl.grad(z)) * dx
+    # − ρ(φ) f: body force
+    F -= ufl.inner(rho * body_force, z) * dx
+    return F

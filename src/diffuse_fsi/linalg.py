@@ -1,0 +1,141 @@
+"""Linear solves through PETSc with reused objects.
+
+A :class:`LinearSolver` compiles its forms once, owns a preallocated matrix and
+vectors, and keeps its KSP between solves, so that MUMPS reuses the symbolic
+factorisation while the sparsity pattern is unchanged (every sub-iteration and
+step re-assembles values only).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+import dolfinx.fem as fem
+import dolfinx.fem.petsc as fem_petsc
+import numpy as np
+from petsc4py import PETSc
+
+from diffuse_fsi.timing import PhaseTimer
+
+DIRECT: dict[str, Any] = {
+    "ksp_type": "preonly",
+    "pc_type": "lu",
+    "pc_factor_mat_solver_type": "mumps",
+}
+
+
+class LinearSolveError(RuntimeError):
+    """A KSP did not converge."""
+
+
+class LinearSolver:
+    """Solve ``a(u, w) = L(w) + L_step(w)`` for ``u`` with Dirichlet ``bcs``.
+
+    ``L_step`` (optional) is a linear form that changes only between time steps
+    (manufactured forcing, say): it is assembled by :meth:`update_step_terms`
+    and added to every solve of the step.
+    """
+
+    def __init__(
+        self,
+        name: str,
+        a: Any,
+        L: Any,
+        u: fem.Function,
+        bcs: Sequence[fem.DirichletBC] = (),
+        *,
+        L_step: Any | None = None,
+        petsc_options: dict[str, Any] | None = None,
+        nullspace_dofs: np.ndarray | None = None,
+        timer: PhaseTimer | None = None,
+        jit_options: dict[str, Any] | None = None,
+    ) -> None:
+        self.name = name
+        self.u = u
+        self.bcs = list(bcs)
+        self.timer = timer if timer is not None else PhaseTimer()
+        with self.timer(name, "compile"):
+            self.a = fem.form(a, jit_options=jit_options)
+            self.L = fem.form(L, jit_options=jit_options)
+            self.L_step = fem.form(L_step, jit_options=jit_options) if L_step is not None else None
+        self.A = fem_petsc.create_matrix(self.a)
+        self.b = fem_petsc.create_vector(fem.extract_function_spaces([self.L])[0])
+        self.x = self.b.duplicate()
+        self.b_step = self.b.duplicate() if self.L_step is not None else None
+        comm = u.function_space.mesh.comm
+
+        self.nullspace = None
+        if nullspace_dofs is not None:
+            ns = self.b.duplicate()
+            ns.set(0.0)
+            owned = nullspace_dofs[nullspace_dofs < ns.getLocalSize()]
+            ns.array_w[owned] = 1.0
+            ns.normalize()
+            self.nullspace = PETSc.NullSpace().create(vectors=[ns], comm=comm)
+            self.A.setNullSpace(self.nullspace)
+
+        options = dict(DIRECT)
+        if nullspace_dofs is not None:
+            # MUMPS null-pivot detection for the constant-pressure mode (the
+            # pressure is fixed afterwards by its mean, SPEC §6.5)
+            options.update({"mat_mumps_icntl_24": 1, "mat_mumps_icntl_25": 0})
+        options.update(petsc_options or {})
+        self.prefix = f"dfsi_{name}_{id(self)}_"
+        opts = PETSc.Options()
+        for key, value in options.items():
+            opts[self.prefix + key] = value
+        self.ksp = PETSc.KSP().create(comm)
+        self.ksp.setOptionsPrefix(self.prefix)
+        self.ksp.setOperators(self.A)
+        self.ksp.setFromOptions()
+        self.A.setOptionsPrefix(self.prefix)
+        self.A.setFromOptions()
+        self.b.setOptionsPrefix(self.prefix)
+        self.b.setFromOptions()
+        for key in options:
+            del opts[self.prefix + key]
+        self.iterations = 0
+
+    def update_step_terms(self) -> None:
+        """Assemble ``L_step`` (call once per time step, after its data change)."""
+        if self.L_step is None:
+            return
+        with self.timer(self.name, "assemble"):
+            with self.b_step.localForm() as loc:
+                loc.set(0.0)
+            fem_petsc.assemble_vector(self.b_step, self.L_step)
+            self.b_step.ghostUpdate(addv=PETSc.InsertMode.ADD, mode=PETSc.ScatterMode.REVERSE)
+
+    def assemble(self) -> None:
+        with self.timer(self.name, "assemble"):
+            self.A.zeroEntries()
+            fem_petsc.assemble_matrix(self.A, self.a, bcs=self.bcs)
+            self.A.assemble()
+            with self.b.localForm() as loc:
+                loc.set(0.0)
+            fem_petsc.assemble_vector(self.b, self.L)
+            fem_petsc.apply_lifting(self.b, [self.a], bcs=[self.bcs])
+            self.b.ghostUpdate(addv=PETSc.InsertMode.ADD, mode=PETSc.ScatterMode.REVERSE)
+            if self.b_step is not None:
+                self.b.axpy(1.0, self.b_step)
+            fem_petsc.set_bc(self.b, self.bcs)
+            if self.nullspace is not None:
+                self.nullspace.remove(self.b)
+
+    def solve(self) -> fem.Function:
+        self.assemble()
+        with self.timer(self.name, "solve"):
+            self.ksp.solve(self.b, self.x)
+        reason = self.ksp.getConvergedReason()
+        if reason < 0:
+            raise LinearSolveError(f"{self.name}: KSP diverged (reason {reason})")
+        self.iterations = self.ksp.getIterationNumber()
+        with self.timer(self.name, "other"):
+            self.x.ghostUpdate(addv=PETSc.InsertMode.INSERT, mode=PETSc.ScatterMode.FORWARD)
+            fem_petsc.assign(self.x, self.u)
+        return self.u
+
+    def destroy(self) -> None:
+        for obj in (self.ksp, self.A, self.b, self.x, self.b_step, self.nullspace):
+            if obj is not None:
+                obj.destroy()

@@ -1,0 +1,118 @@
+"""Material laws of the diffuse-interface model (SPEC §1, paper §2.2).
+
+All laws are linear interpolations in the phase field φ (φ = 1 fluid, φ = −1
+structure)::
+
+    ρ(φ) = ρ_F (1+φ)/2 + ρ_S (1−φ)/2      μ(φ) = μ_F (1+φ)/2 + μ_S (1−φ)/2
+    G(φ) = G_F (1+φ)/2 + G_S (1−φ)/2      α(φ) = α_F (1+φ)/2
+
+Cahn–Hilliard has no maximum principle, so the discrete φ leaves [−1, 1]
+slightly. With the falling-ball viscosity ratio μ_S/μ_F = 4e5 an overshoot of
+φ gives a *negative* viscosity. SPEC §6.3: the coefficients are evaluated at φ
+clipped to [−1, 1] (switchable), so that no material coefficient changes sign.
+
+The functions here take and return UFL expressions; the parameters are UFL
+constants (``dolfinx.fem.Constant``) so that the compiled kernels do not depend
+on their values and are reused across cases and refinement levels.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import ufl
+
+
+def clip(phi: Any) -> Any:
+    """φ clipped to [−1, 1] (a UFL expression)."""
+    return ufl.max_value(ufl.min_value(phi, 1.0), -1.0)
+
+
+def fluid_fraction(phi: Any) -> Any:
+    """(1+φ)/2: 1 in the fluid, 0 in the structure."""
+    return 0.5 * (1.0 + phi)
+
+
+def solid_fraction(phi: Any) -> Any:
+    """(1−φ)/2: 0 in the fluid, 1 in the structure."""
+    return 0.5 * (1.0 - phi)
+
+
+def double_well_derivative(phi: Any) -> Any:
+    """W'(φ) = φ³ − φ for W(φ) = (φ² − 1)²/4."""
+    return phi**3 - phi
+
+
+def double_well(phi: Any) -> Any:
+    """W(φ) = (φ² − 1)²/4."""
+    return 0.25 * (phi**2 - 1.0) ** 2
+
+
+def double_well_derivative_linearised(phi: Any, phi_lagged: Any) -> Any:
+    """The paper's linearisation W'_lin(φ_κ, φ_{κ+1}) = φ_{κ+1} φ_κ² − φ_{κ+1}
+    (§5, "In this section, we use the double-well potential ..."); it is linear in
+    ``phi`` (the unknown φ_{κ+1}) and equals W'(φ) when ``phi_lagged == phi``."""
+    return phi * phi_lagged**2 - phi
+
+
+@dataclass(frozen=True)
+class MaterialLaws:
+    """ρ, μ, G, α as functions of φ, and the mobility M(φ).
+
+    Attributes are UFL constants (or floats). ``clip_phi`` selects the SPEC §6.3
+    clipping. ``mobility_kind`` is ``"constant"`` (M = M₀) or ``"degenerate"``
+    (M = M₀ (1 − φ²), evaluated at clipped φ so that M ≥ 0).
+    """
+
+    rho_F: Any
+    rho_S: Any
+    mu_F: Any
+    mu_S: Any
+    G_F: Any
+    G_S: Any
+    alpha_F: Any
+    mobility: Any
+    mobility_kind: str = "constant"
+    clip_phi: bool = True
+
+    def _phi(self, phi: Any) -> Any:
+        return clip(phi) if self.clip_phi else phi
+
+    def _interp(self, phi: Any, fluid: Any, solid: Any) -> Any:
+        p = self._phi(phi)
+        return fluid * fluid_fraction(p) + solid * solid_fraction(p)
+
+    def rho(self, phi: Any) -> Any:
+        """Density ρ(φ) [g/cm³ in CGS]."""
+        return self._interp(phi, self.rho_F, self.rho_S)
+
+    def mu(self, phi: Any) -> Any:
+        """Dynamic viscosity μ(φ) [poise]."""
+        return self._interp(phi, self.mu_F, self.mu_S)
+
+    def G(self, phi: Any) -> Any:
+        """Shear modulus G(φ) [dyne/cm²]."""
+        return self._interp(phi, self.G_F, self.G_S)
+
+    def dG_dphi(self) -> Any:
+        """G'(φ) = (G_F − G_S)/2 (constant: G is linear in φ)."""
+        return 0.5 * (self.G_F - self.G_S)
+
+    def alpha(self, phi: Any) -> Any:
+        """Relaxation coefficient α(φ) = α_F (1+φ)/2 [dyne/(cm² s)]."""
+        return self.alpha_F * fluid_fraction(self._phi(phi))
+
+    def M(self, phi: Any) -> Any:
+        """Mobility M(φ)."""
+        if self.mobility_kind == "constant":
+            return self.mobility
+        if self.mobility_kind == "degenerate":
+            p = clip(phi)
+            return self.mobility * (1.0 - p * p)
+        raise ValueError(f"unknown mobility kind {self.mobility_kind!r}")
+
+    @property
+    def drho(self) -> Any:
+        """(ρ_F − ρ_S)/2, the coefficient of the (M∇m·∇)v term of (m1)."""
+        return 0.5 * (self.rho_F - self.rho_S)

@@ -1,0 +1,156 @@
+"""Typed, frozen parameter sets of the model and of Algorithm 1.
+
+Every value is checked on construction, so that bad input fails with a message
+naming the parameter *before* any compute (DEVELOPERS.md, "Bad input").
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields
+from typing import Any
+
+
+class ParameterError(ValueError):
+    """A parameter has an invalid value; the message names it."""
+
+
+def _check_finite(obj: Any) -> None:
+    for f in fields(obj):
+        value = getattr(obj, f.name)
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            continue
+        if not math.isfinite(value):
+            raise ParameterError(f"{type(obj).__name__}.{f.name} must be finite, got {value!r}")
+
+
+def _check_nonneg(obj: Any, *names: str) -> None:
+    for name in names:
+        value = getattr(obj, name)
+        if value < 0:
+            raise ParameterError(f"{name} must be >= 0, got {value!r}")
+
+
+def _check_pos(obj: Any, *names: str) -> None:
+    for name in names:
+        value = getattr(obj, name)
+        if not value > 0:
+            raise ParameterError(f"{name} must be > 0, got {value!r}")
+
+
+@dataclass(frozen=True)
+class Physics:
+    """Material and model parameters (SPEC §1). Units as the case chooses (the
+    paper's Example 2 is CGS: g/cm³, poise, dyne/cm², cm/s²).
+
+    ``trace_term`` switches on the ½ G'(φ) tr B term of (m4) (SPEC §6.2, off by
+    default); ``clip_phi`` the coefficient clipping of SPEC §6.3 (on by default).
+    """
+
+    rho_F: float = 1.0
+    rho_S: float = 1.0
+    mu_F: float = 1.0
+    mu_S: float = 1.0
+    G_F: float = 0.0
+    G_S: float = 1.0
+    alpha_F: float = 1.0
+    gamma: float = 1e-4
+    eps: float = 0.05
+    mobility: float = 1.0
+    mobility_kind: str = "constant"
+    delta_stab: float = 0.0
+    body_force: tuple[float, ...] = (0.0, 0.0)
+    trace_term: bool = False
+    clip_phi: bool = True
+
+    def __post_init__(self) -> None:
+        _check_finite(self)
+        _check_pos(self, "rho_F", "rho_S", "eps")
+        _check_nonneg(self, "mu_F", "mu_S", "G_F", "G_S", "alpha_F", "gamma", "mobility", "delta_stab")
+        if self.mobility_kind not in ("constant", "degenerate"):
+            raise ParameterError(
+                f"mobility_kind must be 'constant' or 'degenerate', got {self.mobility_kind!r}"
+            )
+        if not all(math.isfinite(c) for c in self.body_force):
+            raise ParameterError(f"body_force must be finite, got {self.body_force!r}")
+        # (m5) degenerates where G and α vanish together: G(φ) = α(φ) = 0 at
+        # φ = −1 needs G_S > 0, at φ = 1 needs G_F > 0 or α_F > 0. With
+        # G_F = G_S = 0 there is no elasticity at all: B ≡ I is not solved for.
+        if self.elastic:
+            if self.G_S == 0.0:
+                raise ParameterError(
+                    "G_S must be > 0 when G_F > 0 (with G_S = 0 the B equation (m5) is void "
+                    "in the structure); set G_F = G_S = 0 for two-phase flow without elasticity"
+                )
+            if self.G_F == 0.0 and self.alpha_F == 0.0:
+                raise ParameterError(
+                    "G_F and alpha_F cannot both be 0 (the B equation (m5) is void in the fluid)"
+                )
+
+    @property
+    def elastic(self) -> bool:
+        """False for two-phase or pure flow (G_F = G_S = 0): the B sub-problem is skipped."""
+        return not (self.G_F == 0.0 and self.G_S == 0.0)
+
+
+@dataclass(frozen=True)
+class Discretisation:
+    """Polynomial degrees (SPEC §2 default: P2–P1 Taylor–Hood, P2 φ and m, P1 B)."""
+
+    degree_v: int = 2
+    degree_p: int = 1
+    degree_phi: int = 2
+    degree_B: int = 1
+
+    def __post_init__(self) -> None:
+        for name in ("degree_v", "degree_p", "degree_phi", "degree_B"):
+            if getattr(self, name) < 1:
+                raise ParameterError(f"{name} must be >= 1, got {getattr(self, name)!r}")
+        if self.degree_v <= self.degree_p:
+            raise ParameterError(
+                "degree_v must exceed degree_p (an inf-sup stable Taylor–Hood pair), "
+                f"got degree_v={self.degree_v}, degree_p={self.degree_p}"
+            )
+
+
+@dataclass(frozen=True)
+class SubIterationControl:
+    """The stopping rule of the sub-iteration loop (SPEC §2, §6.6).
+
+    The loop stops when the relative L² increments of v, φ and B all fall below
+    ``tol``. It *stalls* when the increments stop decreasing at a level no larger
+    than ``stall_tol`` for ``stall_window`` sweeps (round-off floor); a stall is
+    accepted (and reported) when ``accept_stall``. It *diverges* when an increment
+    exceeds ``divergence_limit`` or is not finite. After ``max_iter`` sweeps
+    without convergence the step fails (or is cut, with ``cut_steps``).
+    """
+
+    tol: float = 1e-8
+    max_iter: int = 50
+    stall_tol: float = 1e-6
+    stall_window: int = 6
+    accept_stall: bool = True
+    divergence_limit: float = 1e3
+    cut_steps: bool = False
+    max_cuts: int = 6
+
+    def __post_init__(self) -> None:
+        _check_finite(self)
+        _check_pos(self, "tol", "divergence_limit")
+        _check_nonneg(self, "stall_tol")
+        if self.max_iter < 1:
+            raise ParameterError(f"max_iter must be >= 1, got {self.max_iter!r}")
+        if self.stall_window < 2:
+            raise ParameterError(f"stall_window must be >= 2, got {self.stall_window!r}")
+
+
+@dataclass(frozen=True)
+class SolverOptions:
+    """PETSc options per sub-problem (merged over the MUMPS defaults)."""
+
+    cahn_hilliard: dict[str, Any] = field(default_factory=dict)
+    elastic_tensor: dict[str, Any] = field(default_factory=dict)
+    navier_stokes: dict[str, Any] = field(default_factory=dict)
+    projection: dict[str, Any] = field(
+        default_factory=lambda: {"ksp_type": "cg", "pc_type": "jacobi", "ksp_rtol": 1e-13, "ksp_atol": 1e-30}
+    )

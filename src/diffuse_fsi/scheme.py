@@ -1,0 +1,166 @@
+"""Algorithm 1: half steps, strongly coupled sub-iterations, extrapolation.
+
+The scheme owns the loops and knows no physics: it drives any object that
+implements :class:`CoupledProblem` (the FEM problem, or a cheap fake in the unit
+tests). Time stepping is a generator yielding :class:`StepInfo`; writers,
+diagnostics, progress bars and tests are its consumers.
+
+Per step (SPEC §2)::
+
+    prepare_step(tⁿ, Δt)          # Δt/2, data at t^{n+1/2}
+    predict()                     # z_(0) = 3/2 zⁿ − 1/2 z^{n−1}
+    repeat κ = 0, 1, …:
+        store_iterate()           # z_κ ← z_{κ+1}
+        CH, then B, then NS       # substeps()
+        increments()              # ‖z_{κ+1} − z_κ‖ / ‖z_{κ+1}‖ for v, φ, B
+    until all < tol               # or stall at round-off / divergence / max_iter
+    finish_step()                 # extrapolate to t^{n+1}, shift levels
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Callable, Iterator, Protocol, Sequence
+
+from diffuse_fsi.parameters import SubIterationControl
+
+
+class CoupledProblem(Protocol):
+    """What the scheme needs of a problem."""
+
+    def prepare_step(self, t_n: float, dt: float) -> None: ...
+    def predict(self) -> None: ...
+    def store_iterate(self) -> None: ...
+    def substeps(self) -> Sequence[tuple[str, Callable[[], None]]]: ...
+    def increments(self) -> dict[str, float]: ...
+    def finish_step(self) -> None: ...
+
+
+#: outcomes of the sub-iteration loop
+CONVERGED = "converged"
+STALLED = "stalled"  # increments stagnate at a small level (round-off floor)
+DIVERGED = "diverged"  # increments grow past the limit, or are not finite
+MAX_ITER = "max_iter"  # still contracting (or oscillating) when the count ran out
+
+
+@dataclass
+class FixedPointResult:
+    status: str
+    iterations: int
+    history: list[dict[str, float]] = field(default_factory=list)
+
+    @property
+    def accepted(self) -> bool:
+        return self.status in (CONVERGED, STALLED)
+
+    @property
+    def last(self) -> dict[str, float]:
+        return self.history[-1] if self.history else {}
+
+
+class SubIterationError(RuntimeError):
+    """A step failed to converge; the message names step, time, outcome and increments."""
+
+    def __init__(self, step: int, t: float, dt: float, result: FixedPointResult) -> None:
+        incs = ", ".join(f"{k}={v:.3e}" for k, v in result.last.items())
+        super().__init__(
+            f"step {step} (t = {t:.6g} -> {t + dt:.6g}, dt = {dt:.3g}): sub-iterations "
+            f"{result.status} after {result.iterations} sweeps; last relative increments: {incs}"
+        )
+        self.step = step
+        self.t = t
+        self.dt = dt
+        self.result = result
+
+
+def _classify(history: list[float], control: SubIterationControl) -> str | None:
+    """The outcome so far, or None to keep iterating."""
+    r = history[-1]
+    if not math.isfinite(r) or r > control.divergence_limit:
+        return DIVERGED
+    if r < control.tol:
+        return CONVERGED
+    w = control.stall_window
+    if len(history) > w and r <= control.stall_tol:
+        # stagnation: the last w sweeps did not halve the best increment seen before them
+        before = min(history[:-w])
+        if min(history[-w:]) > 0.5 * before:
+            return STALLED
+    if len(history) >= control.max_iter:
+        if len(history) > w and min(history[-w:]) > 2.0 * min(history[: len(history) - w]):
+            return DIVERGED
+        return MAX_ITER
+    return None
+
+
+def fixed_point(problem: CoupledProblem, control: SubIterationControl) -> FixedPointResult:
+    """Sub-iterate the sweep CH → B → NS until the stopping rule decides."""
+    problem.predict()
+    history: list[dict[str, float]] = []
+    worst: list[float] = []
+    while True:
+        problem.store_iterate()
+        for _name, solve in problem.substeps():
+            solve()
+        inc = problem.increments()
+        history.append(inc)
+        worst.append(max(inc.values()) if inc else 0.0)
+        status = _classify(worst, control)
+        if status is not None:
+            return FixedPointResult(status, len(history), history)
+
+
+@dataclass
+class StepInfo:
+    """One accepted step."""
+
+    step: int  # n + 1
+    t: float  # t^{n+1}
+    dt: float
+    subiterations: int
+    status: str  # converged | stalled
+    increments: dict[str, float]
+    cuts: int = 0
+
+
+def time_steps(
+    problem: CoupledProblem,
+    *,
+    dt: float,
+    t_end: float,
+    t0: float = 0.0,
+    step0: int = 0,
+    control: SubIterationControl = SubIterationControl(),
+    should_stop: Callable[[], bool] | None = None,
+) -> Iterator[StepInfo]:
+    """Advance from ``t0`` to ``t_end`` with steps ``dt``; yield after each step.
+
+    A step whose sub-iterations do not converge raises :class:`SubIterationError`,
+    or, with ``control.cut_steps``, is retried with Δt/2 (up to ``max_cuts``
+    times); the following step returns to ``dt``. The last step is shortened to
+    land on ``t_end``. ``should_stop`` is polled after each step.
+    """
+    if dt <= 0:
+        raise ValueError(f"dt must be > 0, got {dt!r}")
+    t = t0
+    n = step0
+    tiny = 1e-9 * dt
+    while t < t_end - tiny:
+        step_dt = min(dt, t_end - t)
+        cuts = 0
+        while True:
+            problem.prepare_step(t, step_dt)
+            result = fixed_point(problem, control)
+            if result.accepted:
+                break
+            if not control.cut_steps or cuts >= control.max_cuts:
+                raise SubIterationError(n + 1, t, step_dt, result)
+            cuts += 1
+            step_dt *= 0.5
+        problem.finish_step()
+        t += step_dt
+        n += 1
+        yield StepInfo(n, t, step_dt, result.iterations, result.status, result.last, cuts)
+        if should_stop is not None and should_stop():
+            return
