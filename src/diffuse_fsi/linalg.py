@@ -64,21 +64,36 @@ class LinearSolver:
         self.b_step = self.b.duplicate() if self.L_step is not None else None
         comm = u.function_space.mesh.comm
 
+        # A singular operator (v prescribed on all of ∂Ω: p up to a constant) is
+        # solved in L²₀ by a Krylov method that projects out the null space,
+        # preconditioned by an exact LU of the operator with one pressure row and
+        # column pinned. (MUMPS' null-pivot detection on the singular matrix was
+        # tried first: it returned a wrong solution, relative residual 1.5, in
+        # the manufactured Case 2 at h = 0.2.) The pressure mean is fixed by the
+        # caller afterwards (SPEC §6.5).
         self.nullspace = None
+        self.P = None
+        self._pin: list[int] = []
+        options = dict(DIRECT)
         if nullspace_dofs is not None:
             ns = self.b.duplicate()
             ns.set(0.0)
-            owned = nullspace_dofs[nullspace_dofs < ns.getLocalSize()]
+            n_owned = ns.getLocalSize()
+            owned = nullspace_dofs[nullspace_dofs < n_owned]
             ns.array_w[owned] = 1.0
             ns.normalize()
             self.nullspace = PETSc.NullSpace().create(vectors=[ns], comm=comm)
             self.A.setNullSpace(self.nullspace)
-
-        options = dict(DIRECT)
-        if nullspace_dofs is not None:
-            # MUMPS null-pivot detection for the constant-pressure mode (the
-            # pressure is fixed afterwards by its mean, SPEC §6.5)
-            options.update({"mat_mumps_icntl_24": 1, "mat_mumps_icntl_25": 0})
+            self.P = fem_petsc.create_matrix(self.a)
+            first = comm.allgather(int(owned[0]) + self.A.getOwnershipRange()[0] if owned.size else -1)
+            pin_rank = next(r for r, g in enumerate(first) if g >= 0)
+            self._pin = [first[pin_rank]] if comm.rank == pin_rank else []
+            # the pressure block has no diagonal entries: add the pinned one
+            self.P.setOption(PETSc.Mat.Option.NEW_NONZERO_ALLOCATION_ERR, False)
+            for g in self._pin:
+                self.P.setValue(g, g, 0.0, addv=PETSc.InsertMode.ADD_VALUES)
+            self.P.assemble()
+            options.update({"ksp_type": "gmres", "ksp_rtol": 1e-13, "ksp_atol": 1e-50, "ksp_max_it": 50})
         options.update(petsc_options or {})
         self.prefix = f"dfsi_{name}_{id(self)}_"
         opts = PETSc.Options()
@@ -86,7 +101,7 @@ class LinearSolver:
             opts[self.prefix + key] = value
         self.ksp = PETSc.KSP().create(comm)
         self.ksp.setOptionsPrefix(self.prefix)
-        self.ksp.setOperators(self.A)
+        self.ksp.setOperators(self.A, self.P if self.P is not None else self.A)
         self.ksp.setFromOptions()
         self.A.setOptionsPrefix(self.prefix)
         self.A.setFromOptions()
@@ -111,6 +126,10 @@ class LinearSolver:
             self.A.zeroEntries()
             fem_petsc.assemble_matrix(self.A, self.a, bcs=self.bcs)
             self.A.assemble()
+            if self.P is not None:
+                self.P.zeroEntries()
+                self.P.axpy(1.0, self.A, structure=PETSc.Mat.Structure.SUBSET_NONZERO_PATTERN)
+                self.P.zeroRowsColumns(self._pin, diag=1.0)
             with self.b.localForm() as loc:
                 loc.set(0.0)
             fem_petsc.assemble_vector(self.b, self.L)
@@ -136,6 +155,6 @@ class LinearSolver:
         return self.u
 
     def destroy(self) -> None:
-        for obj in (self.ksp, self.A, self.b, self.x, self.b_step, self.nullspace):
+        for obj in (self.ksp, self.A, self.P, self.b, self.x, self.b_step, self.nullspace):
             if obj is not None:
                 obj.destroy()

@@ -1,0 +1,123 @@
+"""Command line: thin — parse, validate, call the API. Nothing runs at import.
+
+    diffuse-fsi cases
+    diffuse-fsi convergence CASE [--levels 0,1,2,3] [--out DIR] [--quiet]
+
+Bad input (unknown case, bad level list, invalid parameters) gives a one-line
+error on stderr and exit status 2, before anything is computed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Sequence
+
+USAGE_ERROR = 2
+
+
+class CLIError(Exception):
+    """Bad command-line input: reported in one line, exit status 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # one line, exit 2
+        raise CLIError(message)
+
+
+def _parse_levels(text: str) -> list[int]:
+    try:
+        levels = [int(tok) for tok in text.split(",") if tok.strip() != ""]
+    except ValueError:
+        raise CLIError(f"--levels: expected comma-separated integers like 0,1,2, got {text!r}") from None
+    if not levels:
+        raise CLIError("--levels: empty level list")
+    if any(lv < 0 or lv > 8 for lv in levels):
+        raise CLIError(f"--levels: levels must lie in 0..8, got {text!r}")
+    if sorted(set(levels)) != levels:
+        raise CLIError(f"--levels: levels must be distinct and increasing, got {text!r}")
+    return levels
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="diffuse-fsi", description="Diffuse-interface fluid-structure interaction.")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    sub.add_parser("cases", help="list the built-in cases")
+    conv = sub.add_parser("convergence", help="manufactured-solution convergence study (paper Example 1)")
+    conv.add_argument("case", help="a built-in manufactured case: mms-case1 or mms-case2")
+    conv.add_argument("--levels", default="0,1,2,3", help="comma-separated refinement levels (default 0,1,2,3)")
+    conv.add_argument("--out", default=None, help="output directory (default results/CASE)")
+    conv.add_argument("--quiet", action="store_true", help="no progress bar")
+    return parser
+
+
+def _cmd_cases() -> int:
+    from diffuse_fsi.mms import MMS_CASES
+
+    for name, case in MMS_CASES.items():
+        print(f"{name:<22} {case.description}")
+    return 0
+
+
+def _cmd_convergence(args: argparse.Namespace) -> int:
+    from mpi4py import MPI
+
+    from diffuse_fsi.mms import MMS_CASES
+
+    if args.case not in MMS_CASES:
+        raise CLIError(f"unknown case {args.case!r}; built-in manufactured cases: {', '.join(MMS_CASES)}")
+    levels = _parse_levels(args.levels)
+    case = MMS_CASES[args.case]
+    out = Path(args.out) if args.out else Path("results") / case.name
+
+    from diffuse_fsi.convergence import format_table, study, write_outputs
+
+    comm = MPI.COMM_WORLD
+    root = comm.rank == 0
+    bar = None
+    if root and not args.quiet:
+        from tqdm import tqdm
+
+        total = sum(round(case.t_end / case.level(lv)[1]) for lv in levels)
+        bar = tqdm(total=total, desc=case.name, unit="step")
+
+    def progress(level: int, info: object) -> None:
+        if bar is not None:
+            bar.set_postfix(level=level, t=f"{info.t:.3f}", subit=info.subiterations)  # type: ignore[attr-defined]
+            bar.update(1)
+
+    results, rates = study(case, levels, comm, progress=progress)
+    if bar is not None:
+        bar.close()
+    if root:
+        write_outputs(out, case, results, rates)
+        print(format_table(case, results, rates))
+        print(f"wrote {out}/convergence.json, convergence.png, norms.csv, norms.png")
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+        if args.command == "cases":
+            return _cmd_cases()
+        if args.command == "convergence":
+            return _cmd_convergence(args)
+    except CLIError as exc:
+        print(f"diffuse-fsi: error: {exc}", file=sys.stderr)
+        return USAGE_ERROR
+    except Exception as exc:  # ParameterError and friends: named, one line
+        from diffuse_fsi.parameters import ParameterError
+
+        if isinstance(exc, ParameterError):
+            print(f"diffuse-fsi: error: {exc}", file=sys.stderr)
+            return USAGE_ERROR
+        raise
+    parser.print_help()
+    return USAGE_ERROR
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,338 @@
+"""Per-step diagnostics: body geometry and motion, gap to the bottom wall, mass of
+φ, and the terms of the paper's diffuse-interface energy law (SPEC §5, the CSV
+time series).
+
+:class:`Diagnostics` compiles every form once (in ``__init__``); a call costs a
+handful of scalar assemblies, one ``allreduce`` and a few numpy vector
+operations. It is meant to be called right after each step, i.e. after
+:meth:`FSIProblem.finish_step`, when
+
+* level ``"n"``   holds z^{n+1} (the new time level t^{n+1}),
+* level ``"nm1"`` holds z^n   (the previous time level t^n),
+* level ``"new"`` still holds the converged half-step iterate z^{n+1/2} that
+  produced the step.
+
+All values are MPI-reduced: every rank gets the same dict.
+
+The energy law (paper §2.2.1, Theorem "energy estimate for the diffuse
+interface model", proof with z = v, q = p, κ = m, ψ = D_t φ, A = ½ I)::
+
+    d/dt [ ∫ ρ(φ)|v|²/2  +  ½ ‖G(φ) tr B‖_*  +  (γ/ε) ∫ W(φ)  +  (γε/2) ∫ |∇φ|² ]
+        + ∫ 2μ(φ)|D(v)|²  +  ∫ M(φ)|∇m|²  +  ½ ‖α(φ) tr B‖_*
+      = (α_F d/4) |Ω|  +  (α_F d/4) ∫ φ₀  +  ∫ ρ(φ) f · v
+
+with the paper's trace functional (eq. ``eq:trace-functional``, defined for
+symmetric positive-definite B)::
+
+    ‖B‖_{*,Ω} := ∫_Ω tr B,    so   ½ ‖G(φ) tr B‖_* = ½ ∫ G(φ) tr B,
+                                   ½ ‖α(φ) tr B‖_* = ½ ∫ α(φ) tr B
+
+(the paper writes the weight inside the "norm"; it is the weighted integral of
+tr B, not a norm, and no log det term appears). The paper's statement prints
+the body-force power as ``∫ ρ(φ) f``; its proof makes it ∫ ρ(φ) f · v.
+
+The source (α_F d/4)(|Ω| + ∫φ₀) comes from ½ ∫ α(φ)(tr B − d) with
+(d/2)∫α(φ) = (α_F d/4) ∫ (1+φ) and conservation of ∫φ. Here it is evaluated
+as (d/2) ∫ α(φ^{n+1/2}), which is that value at the current ∫φ (and at φ
+clipped to [−1, 1] when the material laws clip, SPEC §6.3).
+
+**The ½ G'(φ) tr B term of (m4)** is what cancels the exchange term
+−½ ∫ G'(φ) tr B D_t φ that comes out of d/dt ½∫G(φ) tr B. It is off by default
+(SPEC §6.2); then the law acquires the extra power (using (m3) and M∇m·n = 0)::
+
+    trace_exchange_power = ½ ∫ G'(φ) tr B  D_t φ = −½ G' ∫ M(φ) ∇(tr B) · ∇m,
+
+G' = (G_F − G_S)/2, which is reported (and is 0 when the term is on, or
+without elasticity). The stabilisation δ_stab (∇B, ∇A) contributes nothing
+(A = ½ I has ∇A = 0).
+
+**Discrete balance.** Algorithm 1 is a midpoint rule: half step to t^{n+1/2},
+linear extrapolation to t^{n+1}. With energies E at the full levels and rates
+at the half step, one checks::
+
+    E^{n+1} − E^n  ≈  Δt · energy_rate,
+    energy_rate = − (viscous + ch + relaxation) + (body force + source + trace exchange)
+                = − viscous − ch − ½∫α(φ)(tr B − d) + body force + trace exchange,
+
+evaluated at z^{n+1/2}; ``energy_balance_residual`` is the left side minus the
+right side. It is not zero: the partitioned scheme (lagged convecting velocity,
+linearised W', ρ-weighted projection of the extrapolated momentum, the weakly
+divergence-free Taylor–Hood velocity, clipping of the coefficients) is not
+exactly energy-stable. The residual vanishes (to quadrature and round-off)
+only for velocity Dirichlet data v = 0 on all of ∂Ω; a moving wall does work
+that is not counted here.
+
+Keys returned by :meth:`Diagnostics.__call__` (energies and geometry at level
+``"n"`` = t^{n+1} unless stated):
+
+=============================  ===============================================
+``mass``                       ∫ φ
+``structure_volume``           ∫ (1 − φ̂)/2,  φ̂ = φ clipped to [−1, 1]
+``centroid_x|y|z``             ∫ x (1 − φ̂)/2 / structure_volume
+``velocity_x|y|z``             ∫ v (1 − φ̂)/2 / structure_volume
+``gap_bottom``                 nodal: min{x_vert(a) : φ(a) ≤ 0} − min x_vert
+``gap_bottom_interp``          sub-cell estimate (see :meth:`Diagnostics.gap`)
+``gap_wall``                   nodal distance of the structure to the mesh's
+                               bounding box (an axis-aligned box domain)
+``phi_min``, ``phi_max``       nodal extrema of φ
+``kinetic_energy``             ∫ ρ(φ)|v|²/2
+``elastic_energy``             ½ ‖G(φ) tr B‖_* = ½ ∫ G(φ) tr B
+``interface_energy``           (γ/ε) ∫ W(φ) + (γε/2) ∫ |∇φ|²,  W = (φ²−1)²/4
+``total_energy``               kinetic + elastic + interface
+``total_energy_prev``          the same at level ``"nm1"`` (t^n)
+``viscous_dissipation``        ∫ 2μ(φ)|D(v)|²                   (half step)
+``ch_dissipation``             ∫ M(φ)|∇m|²                      (half step)
+``relaxation_dissipation``     ½ ‖α(φ) tr B‖_* = ½ ∫ α(φ) tr B  (half step)
+``relaxation_source``          (d/2) ∫ α(φ) ≈ (α_F d/4)(|Ω| + ∫φ₀)  (half step)
+``relaxation_net``             ½ ∫ α(φ)(tr B − d) (= the two above, subtracted
+                               without cancellation)             (half step)
+``body_force_power``           ∫ ρ(φ) f · v  (f at t^{n+1/2})    (half step)
+``trace_exchange_power``       −½ G' ∫ M(φ) ∇tr B · ∇m          (half step)
+``dissipation``                viscous + ch + relaxation_dissipation
+``energy_rate``                body force + trace exchange − viscous − ch
+                               − relaxation_net
+``energy_change``              total_energy − total_energy_prev
+``energy_balance_residual``    energy_change − Δt · energy_rate
+=============================  ===============================================
+
+"Vertical" is the last coordinate: y in 2D, z in 3D.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import dolfinx.fem as fem
+import numpy as np
+import ufl
+from mpi4py import MPI
+
+from diffuse_fsi.forms.navier_stokes import symgrad
+from diffuse_fsi.materials import clip, double_well, solid_fraction
+from diffuse_fsi.problem import FSIProblem
+
+_AXES = ("x", "y", "z")
+
+
+def _lattice_neighbour_pairs(points: np.ndarray, degree: int, simplex: bool) -> np.ndarray:
+    """Pairs (i, j), i < j, of reference dof points that are neighbours on the
+    degree-k lattice: the edges of the standard subdivision of the cell into
+    k^d small cells (for simplices: barycentric coordinates differ by ±1/k in
+    exactly two entries; for tensor cells: one coordinate differs by 1/k)."""
+    if simplex:
+        bary = np.column_stack([1.0 - points.sum(axis=1), points])
+    else:
+        bary = points
+    idx = np.rint(bary * degree).astype(np.int64)
+    diff = np.abs(idx[:, None, :] - idx[None, :, :]).sum(axis=2)
+    want = 2 if simplex else 1
+    i, j = np.nonzero(np.triu(diff == want, k=1))
+    return np.column_stack([i, j])
+
+
+class Diagnostics:
+    """Time-series diagnostics of an :class:`FSIProblem` (see the module docstring).
+
+    Args:
+        problem: the problem (its fields are read, never written).
+        quadrature_degree: fixed quadrature degree for every form; ``None``
+            lets UFL estimate it per integrand (W(φ) with P2 φ: degree 8).
+    """
+
+    def __init__(self, problem: FSIProblem, *, quadrature_degree: int | None = None) -> None:
+        self.problem = problem
+        self.comm = problem.comm
+        mesh = problem.mesh
+        d = problem.dim
+        self.dim = d
+        self.vertical = d - 1
+        md = {} if quadrature_degree is None else {"quadrature_degree": quadrature_degree}
+        dx = ufl.dx(domain=mesh, metadata=md)
+        mat = problem.materials
+        gamma, eps = problem.gamma, problem.eps
+        x = ufl.SpatialCoordinate(mesh)
+        I = ufl.Identity(d)  # noqa: E741
+
+        def fields(key: str) -> tuple[Any, Any, Any, Any]:
+            return (
+                problem.level("phi", key),
+                problem.level("m", key),
+                problem.level("v", key),
+                problem.level("B", key),
+            )
+
+        def energies(key: str) -> dict[str, Any]:
+            phi, _m, v, B = fields(key)
+            return {
+                "kinetic_energy": 0.5 * mat.rho(phi) * ufl.inner(v, v),
+                "elastic_energy": 0.5 * mat.G(phi) * ufl.tr(B),
+                "interface_energy": (gamma / eps) * double_well(phi)
+                + 0.5 * gamma * eps * ufl.inner(ufl.grad(phi), ufl.grad(phi)),
+            }
+
+        integrands: dict[str, Any] = {}
+        # --- level n (t^{n+1}): mass, geometry, motion, energies ----------------
+        phi, _m, v, _B = fields("n")
+        w = solid_fraction(clip(phi))
+        integrands["mass"] = phi
+        integrands["structure_volume"] = w
+        for i in range(d):
+            integrands[f"_first_moment_{_AXES[i]}"] = x[i] * w
+            integrands[f"_momentum_{_AXES[i]}"] = v[i] * w
+        integrands.update(energies("n"))
+        # --- level nm1 (t^n): energies for the balance -------------------------
+        integrands.update({f"{k}_prev": e for k, e in energies("nm1").items()})
+        # --- half step (t^{n+1/2}): dissipation and power -------------------------
+        phi, m, v, B = fields("new")
+        alpha = mat.alpha(phi)
+        integrands["viscous_dissipation"] = 2.0 * mat.mu(phi) * ufl.inner(symgrad(v), symgrad(v))
+        integrands["ch_dissipation"] = mat.M(phi) * ufl.inner(ufl.grad(m), ufl.grad(m))
+        integrands["relaxation_dissipation"] = 0.5 * alpha * ufl.tr(B)
+        integrands["relaxation_source"] = 0.5 * d * alpha
+        integrands["relaxation_net"] = 0.5 * alpha * ufl.tr(B - I)
+        integrands["body_force_power"] = mat.rho(phi) * ufl.inner(problem.body_force, v)
+        self.trace_exchange = problem.physics.elastic and not problem.physics.trace_term
+        if self.trace_exchange:
+            integrands["trace_exchange_power"] = (
+                -0.5 * mat.dG_dphi() * mat.M(phi) * ufl.inner(ufl.grad(ufl.tr(B)), ufl.grad(m))
+            )
+
+        self._names = list(integrands)
+        self._forms = [fem.form(e * dx) for e in integrands.values()]
+
+        # --- nodal data of φ for extrema and gaps ---------------------------------
+        V_phi = problem.V_phi
+        self._map_phi = problem.map_phi
+        self._coords = V_phi.tabulate_dof_coordinates()[:, :d].copy()
+        gx = mesh.geometry.x[:, :d]
+        lo = gx.min(axis=0) if gx.size else np.full(d, np.inf)
+        hi = gx.max(axis=0) if gx.size else np.full(d, -np.inf)
+        self.box_min = np.array([self.comm.allreduce(float(a), op=MPI.MIN) for a in lo])
+        self.box_max = np.array([self.comm.allreduce(float(a), op=MPI.MAX) for a in hi])
+        self.ymin = float(self.box_min[self.vertical])
+        # sub-cell gap: pairs of lattice-neighbour dofs of each cell (P1, P2 only:
+        # for higher degree the cell-local order of edge dofs is not the
+        # reference order on every cell; the nodal estimate is then used)
+        ufl_el = V_phi.ufl_element()
+        degree = ufl_el.embedded_superdegree
+        self._cell_dofs = V_phi.dofmap.list
+        self._pairs: np.ndarray | None = None
+        if degree <= 2 and hasattr(ufl_el, "basix_element"):
+            simplex = mesh.topology.cell_name() in ("interval", "triangle", "tetrahedron")
+            self._pairs = _lattice_neighbour_pairs(
+                np.asarray(ufl_el.basix_element.points), degree, simplex
+            )
+
+    # ------------------------------------------------------------------
+    def _phi_nodal(self) -> np.ndarray:
+        return self.problem.ch["n"].x.array[self._map_phi]
+
+    def gap(self, phi: np.ndarray | None = None) -> tuple[float, float]:
+        """(nodal, sub-cell) distance from the bottom wall to the structure.
+
+        Nodal: min of the vertical dof coordinate over the dofs of φ with
+        φ ≤ 0, minus the mesh's min vertical coordinate. Sub-cell: the same
+        minimum over those dofs *and* the points where φ, linearly interpolated
+        between two lattice-neighbour dofs of a cell, changes sign — the lowest
+        point of {I_h φ ≤ 0} for I_h the piecewise-linear interpolant on the
+        subdivision of each cell into k^d small cells (in 2D exactly; in 3D
+        the octahedron diagonals of the P2 subdivision are not searched).
+        ``nan`` where no dof has φ ≤ 0 (on no rank).
+        """
+        if phi is None:
+            phi = self._phi_nodal()
+        vert = self._coords[:, self.vertical]
+        solid = phi <= 0.0
+        nodal = float(vert[solid].min()) if solid.any() else math.inf
+        interp = nodal
+        if self._pairs is not None and self._cell_dofs.size:
+            cell_phi = phi[self._cell_dofs]
+            crossing = (cell_phi.min(axis=1) <= 0.0) & (cell_phi.max(axis=1) > 0.0)
+            dofs = self._cell_dofs[crossing]
+            if dofs.size:
+                a = dofs[:, self._pairs[:, 0]].ravel()
+                b = dofs[:, self._pairs[:, 1]].ravel()
+                pa, pb = phi[a], phi[b]
+                sel = (pa <= 0.0) != (pb <= 0.0)
+                a, b, pa, pb = a[sel], b[sel], pa[sel], pb[sel]
+                if a.size:
+                    s = pa / (pa - pb)  # φ changes sign strictly inside or at a
+                    yc = vert[a] + s * (vert[b] - vert[a])
+                    interp = min(interp, float(yc.min()))
+        nodal = self.comm.allreduce(nodal, op=MPI.MIN)
+        interp = self.comm.allreduce(interp, op=MPI.MIN)
+        if not math.isfinite(nodal):
+            return math.nan, math.nan
+        return nodal - self.ymin, interp - self.ymin
+
+    def gap_to_box(self, phi: np.ndarray | None = None) -> float:
+        """Nodal distance of the structure (dofs with φ ≤ 0) to the nearest face of
+        the mesh's bounding box (the walls of a box domain); ``nan`` if none."""
+        if phi is None:
+            phi = self._phi_nodal()
+        solid = phi <= 0.0
+        g = math.inf
+        if solid.any():
+            c = self._coords[solid]
+            g = float(min((c - self.box_min).min(), (self.box_max - c).min()))
+        g = self.comm.allreduce(g, op=MPI.MIN)
+        return g if math.isfinite(g) else math.nan
+
+    def __call__(self, dt: float) -> dict[str, float]:
+        problem = self.problem
+        d = self.dim
+        # f at t^{n+1/2}: after finish_step the problem's time is t^{n+1}
+        t_full = float(problem.t.value)
+        problem.t.value = t_full - 0.5 * dt
+        try:
+            local = np.array([fem.assemble_scalar(f) for f in self._forms], dtype=np.float64)
+        finally:
+            problem.t.value = t_full
+        total = self.comm.allreduce(local, op=MPI.SUM)
+        val = dict(zip(self._names, (float(a) for a in total)))
+
+        out: dict[str, float] = {"mass": val["mass"], "structure_volume": val["structure_volume"]}
+        vol = val["structure_volume"]
+        for i in range(d):
+            a = _AXES[i]
+            out[f"centroid_{a}"] = val[f"_first_moment_{a}"] / vol if vol > 0 else math.nan
+        for i in range(d):
+            a = _AXES[i]
+            out[f"velocity_{a}"] = val[f"_momentum_{a}"] / vol if vol > 0 else math.nan
+
+        phi = self._phi_nodal()
+        out["gap_bottom"], out["gap_bottom_interp"] = self.gap(phi)
+        out["gap_wall"] = self.gap_to_box(phi)
+        pmin = float(phi.min()) if phi.size else math.inf
+        pmax = float(phi.max()) if phi.size else -math.inf
+        out["phi_min"] = self.comm.allreduce(pmin, op=MPI.MIN)
+        out["phi_max"] = self.comm.allreduce(pmax, op=MPI.MAX)
+
+        for key in ("kinetic_energy", "elastic_energy", "interface_energy"):
+            out[key] = val[key]
+        out["total_energy"] = out["kinetic_energy"] + out["elastic_energy"] + out["interface_energy"]
+        out["total_energy_prev"] = (
+            val["kinetic_energy_prev"] + val["elastic_energy_prev"] + val["interface_energy_prev"]
+        )
+        for key in (
+            "viscous_dissipation",
+            "ch_dissipation",
+            "relaxation_dissipation",
+            "relaxation_source",
+            "relaxation_net",
+            "body_force_power",
+        ):
+            out[key] = val[key]
+        out["trace_exchange_power"] = val.get("trace_exchange_power", 0.0)
+        out["dissipation"] = out["viscous_dissipation"] + out["ch_dissipation"] + out["relaxation_dissipation"]
+        out["energy_rate"] = (
+            out["body_force_power"]
+            + out["trace_exchange_power"]
+            - out["viscous_dissipation"]
+            - out["ch_dissipation"]
+            - out["relaxation_net"]
+        )
+        out["energy_change"] = out["total_energy"] - out["total_energy_prev"]
+        out["energy_balance_residual"] = out["energy_change"] - dt * out["energy_rate"]
+        return out

@@ -1,0 +1,1 @@
+"""Writers and figures. Figures are built from files on disk, never from the live solver."""
