@@ -261,6 +261,7 @@ def cell_sizes(mesh: dmesh.Mesh, measure: Measure = "diameter", include_ghosts: 
             return np.asarray(mesh.h(1, cells), dtype=np.float64)
         mesh.topology.create_entities(1)
         mesh.topology.create_connectivity(tdim, 1)
+        mesh.topology.create_connectivity(1, tdim)  # Mesh.h(1, ...) needs edge -> cell
         c2e = mesh.topology.connectivity(tdim, 1)
         nedges = mesh.topology.index_map(1)
         lengths = np.asarray(

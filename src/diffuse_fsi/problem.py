@@ -381,6 +381,9 @@ class FSIProblem:
 
     # ------------------------------------------------------------------
     def _interpolate(self, f: fem.Function, expr: Any) -> None:
+        if not ufl.domain.extract_domains(expr):
+            # a constant expression (e.g. B = I): attach the mesh through a zero Constant
+            expr = expr + fem.Constant(self.mesh, 0.0) * expr
         e = fem.Expression(expr, f.function_space.element.interpolation_points)
         f.interpolate(e)
 

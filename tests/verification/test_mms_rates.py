@@ -1,0 +1,65 @@
+"""Example 1 (SPEC §3): observed rates on cheap levels, and the same study under MPI.
+
+The full study (levels 0–3, both cases) runs from the CLI:
+``diffuse-fsi convergence mms-case1`` / ``mms-case2``.
+"""
+
+from __future__ import annotations
+
+
+import pytest
+from mpi4py import MPI
+
+from diffuse_fsi.mms import MMS_CASES, observed_rates, run_level
+
+LEVELS = (0, 1, 2)
+KEYS = ("e_v", "e_B", "e_phi")
+
+
+@pytest.fixture(scope="module")
+def serial_results():
+    return {name: [run_level(case, lv, MPI.COMM_SELF) for lv in LEVELS] for name, case in MMS_CASES.items()}
+
+
+@pytest.mark.parametrize("name", sorted(MMS_CASES))
+def test_second_order(serial_results, name):
+    """Rates between levels 1 and 2 are >= 1.7 for e_v, e_B, e_phi (measured: 1.99-2.02)."""
+    results = serial_results[name]
+    for key in KEYS:
+        rates = observed_rates(results, key)
+        assert rates[-1] >= 1.7, f"{name} {key}: rates {rates}"
+        assert rates[-1] <= 2.3, f"{name} {key}: rates {rates} (super-convergence would hint at a bug)"
+    for r in results:
+        assert r.statuses == {"converged": r.steps}, r.statuses
+
+
+@pytest.mark.parametrize("name", sorted(MMS_CASES))
+def test_error_regression(serial_results, name):
+    """Level-2 errors against values measured at commit time (rtol 1e-6)."""
+    expected = {
+        "mms-case1": {"e_v": 3.3879065e-03, "e_B": 2.4732709e-03, "e_phi": 1.5721861e-03},
+        "mms-case2": {"e_v": 3.5098482e-03, "e_B": 3.3689370e-03, "e_phi": 1.5576553e-03},
+    }[name]
+    r = serial_results[name][2]
+    for key, value in expected.items():
+        assert getattr(r, key) == pytest.approx(value, rel=1e-6), key
+
+
+MPI_CODE = """
+from mpi4py import MPI
+from diffuse_fsi.mms import MMS_CASES, run_level
+out = {name: [run_level(case, lv).summary() for lv in LEVELS] for name, case in MMS_CASES.items()}
+if MPI.COMM_WORLD.rank == 0:
+    print(json.dumps(out))
+"""
+
+
+@pytest.mark.mpi
+def test_mpi_matches_serial(serial_results, mpi_runner):
+    """The same study on 2 ranks gives the serial errors to relative 1e-8 and the same sub-iteration counts."""
+    parallel = mpi_runner(f"LEVELS = {LEVELS!r}\n" + MPI_CODE)
+    for name, levels in parallel.items():
+        for r_par, r_ser in zip(levels, serial_results[name]):
+            for key in KEYS:
+                assert r_par[key] == pytest.approx(getattr(r_ser, key), rel=1e-8), (name, r_par["level"], key)
+            assert r_par["subiterations_mean"] == pytest.approx(r_ser.subiterations_mean, abs=0.5)
