@@ -2,6 +2,8 @@
 
     diffuse-fsi cases
     diffuse-fsi convergence CASE [--levels 0,1,2,3] [--out DIR] [--quiet]
+    diffuse-fsi run CASE [--out DIR] [--preset P] [--set k=v]... [--end-time T] [--restart DIR] [--quiet]
+    diffuse-fsi plot DIR
 
 Bad input (unknown case, bad level list, invalid parameters) gives a one-line
 error on stderr and exit status 2, before anything is computed.
@@ -49,14 +51,81 @@ def build_parser() -> argparse.ArgumentParser:
     conv.add_argument("--levels", default="0,1,2,3", help="comma-separated refinement levels (default 0,1,2,3)")
     conv.add_argument("--out", default=None, help="output directory (default results/CASE)")
     conv.add_argument("--quiet", action="store_true", help="no progress bar")
+    run = sub.add_parser("run", help="run a case (a built-in name or a .toml file)")
+    run.add_argument("case", nargs="?", help="built-in case name or path to a case .toml")
+    run.add_argument("--out", default=None, help="output directory (default results/NAME)")
+    run.add_argument("--preset", default=None, help="a preset of the case file, e.g. quick")
+    run.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                     help="override a case key (TOML value), repeatable")  # fmt: skip
+    run.add_argument("--end-time", type=float, default=None, help="stop at this time instead of time.end")
+    run.add_argument("--restart", default=None, metavar="DIR", help="continue the run in DIR from its checkpoint")
+    run.add_argument("--quiet", action="store_true", help="no progress bar")
+    plot = sub.add_parser("plot", help="rebuild the figures of a run directory from its files")
+    plot.add_argument("dir")
     return parser
 
 
 def _cmd_cases() -> int:
     from diffuse_fsi.mms import MMS_CASES
 
+    from diffuse_fsi.cases import builtin_case_files
+    from diffuse_fsi.config import load_case
+
     for name, case in MMS_CASES.items():
-        print(f"{name:<22} {case.description}")
+        print(f"{name:<22} {case.description}  [diffuse-fsi convergence]")
+    for name, path in sorted(builtin_case_files().items()):
+        c = load_case(path)
+        presets = f" presets: {', '.join(c.presets)}" if c.presets else ""
+        print(f"{name:<22} {c.case.description}  [diffuse-fsi run; {path}]{presets}")
+    return 0
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from mpi4py import MPI
+
+    from diffuse_fsi.cases import build_mesh, check_resolution, load_builtin_or_file
+    from diffuse_fsi.config import ConfigError, load_case
+
+    try:
+        if args.restart:
+            rdir = Path(args.restart)
+            if not (rdir / "case.toml").exists():
+                raise CLIError(f"--restart {rdir}: no case.toml there (not a run directory)")
+            case = load_case(rdir / "case.toml", args.set)
+            out = rdir
+        else:
+            if not args.case:
+                raise CLIError("run: give a CASE (built-in name or .toml) or --restart DIR")
+            case = load_builtin_or_file(args.case, args.set, args.preset)
+            out = Path(args.out) if args.out else Path("results") / case.case.name
+        if args.end_time is not None and not args.end_time > 0:
+            raise CLIError(f"--end-time must be > 0, got {args.end_time}")
+        # mesh resolution check before any time stepping
+        check_resolution(case, build_mesh(case, MPI.COMM_WORLD))
+    except ConfigError as exc:
+        raise CLIError(str(exc)) from None
+
+    from diffuse_fsi.runner import run
+
+    summary = run(case, out, restart=bool(args.restart), end_time=args.end_time, quiet=args.quiet)
+    if MPI.COMM_WORLD.rank == 0:
+        state = "stopped" if summary.stopped else "finished"
+        print(
+            f"{state} at t = {summary.t:.6g} after {summary.steps} steps in {summary.wall_s:.1f} s; "
+            f"mean sub-iterations {summary.subiterations_mean:.2f}; "
+            f"relative drift of int(phi) {summary.mass_drift_rel:.2e}; results in {out}"
+        )
+    return 0
+
+
+def _cmd_plot(args: argparse.Namespace) -> int:
+    from diffuse_fsi.io.figures import plot_run
+
+    d = Path(args.dir)
+    if not (d / "timeseries.csv").exists():
+        raise CLIError(f"{d}: no timeseries.csv (not a run directory)")
+    for p in plot_run(d):
+        print(p)
     return 0
 
 
@@ -105,6 +174,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _cmd_cases()
         if args.command == "convergence":
             return _cmd_convergence(args)
+        if args.command == "run":
+            return _cmd_run(args)
+        if args.command == "plot":
+            return _cmd_plot(args)
     except CLIError as exc:
         print(f"diffuse-fsi: error: {exc}", file=sys.stderr)
         return USAGE_ERROR

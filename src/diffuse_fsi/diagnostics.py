@@ -48,52 +48,83 @@ without elasticity). The stabilisation δ_stab (∇B, ∇A) contributes nothing
 
 **Discrete balance.** Algorithm 1 is a midpoint rule: half step to t^{n+1/2},
 linear extrapolation to t^{n+1}. With energies E at the full levels and rates
-at the half step, one checks::
+at the converged half step z^{n+1/2}, one checks::
 
     E^{n+1} − E^n  ≈  Δt · energy_rate,
     energy_rate = − (viscous + ch + relaxation) + (body force + source + trace exchange)
-                = − viscous − ch − ½∫α(φ)(tr B − d) + body force + trace exchange,
+                = − viscous − ch − ½∫α(φ)(tr B − d) + body force + trace exchange
 
-evaluated at z^{n+1/2}; ``energy_balance_residual`` is the left side minus the
-right side. It is not zero: the partitioned scheme (lagged convecting velocity,
-linearised W', ρ-weighted projection of the extrapolated momentum, the weakly
-divergence-free Taylor–Hood velocity, clipping of the coefficients) is not
-exactly energy-stable. The residual vanishes (to quadrature and round-off)
-only for velocity Dirichlet data v = 0 on all of ∂Ω; a moving wall does work
-that is not counted here.
+(the second line subtracts relaxation and source without cancellation);
+``energy_balance_residual`` is the left side minus the right side.
+
+It is not small on coarse meshes, and the reason is identified: the continuum
+proof uses ∇·v = 0 pointwise, while the Taylor–Hood velocity is only weakly
+divergence-free (∫ q ∇·v = 0 for q in the pressure space). Repeating the proof
+with the discrete test functions (κ = m^{n+1/2} and ψ = (φ^{n+1} − φ^n)/Δt in the
+Cahn–Hilliard system, A = ½ I in (m5), z = v^{n+1/2} in (m1)) leaves two powers
+that vanish for ∇·v = 0:
+
+* ``capillary_mismatch_power`` = γε ∫ (∇φ⊗∇φ) : ∇v − ∫ m v·∇φ: the work of the
+  capillary stress on the flow minus the interface energy the flow removes by
+  advection (continuum: their difference is (γ/ε)∫W ∇·v + (γε/2)∫|∇φ|² ∇·v);
+* ``elastic_divergence_power`` = ½ ∫ G(φ) tr B ∇·v (from ∫ G (v·∇) tr B; in the
+  structure it is G_S times the rate of change of the structure volume, i.e.
+  the drift of ∫φ, SPEC §6.7, seen in the energy).
+
+``divergence_power`` is their sum, and ``energy_balance_residual_discrete`` =
+``energy_balance_residual`` − Δt · ``divergence_power``. Measured (unit square,
+16×16, ε = 0.04; tests/unit/test_diagnostics.py): for a relaxing ellipse the
+continuum residual is 60–85 % of Δt · energy_rate and the discrete one ≲ 1 %;
+for a falling ball, 1.5–8 % and ≲ 0.1 % of the energy change. What remains is
+the time discretisation (linearised W', ρ-weighted projection of the momentum),
+the kinetic-energy terms that also use ∇·v = 0 (not reported), clipping of the
+coefficients and the sub-iteration tolerance. A moving wall (non-zero velocity
+Dirichlet data) does work that is not counted; the law assumes v = 0 on ∂Ω.
+
+With ``FSIProblem(mass_correction=True)`` φ^{n+1} is modified after the
+extrapolation; the energy that correction adds or removes is not in the rates
+and shows up in both residuals.
+
+The call before the first step (level "new" = the initial data, "nm1" = "n")
+gives valid energies and geometry; its rates and balance are not meaningful.
 
 Keys returned by :meth:`Diagnostics.__call__` (energies and geometry at level
 ``"n"`` = t^{n+1} unless stated):
 
-=============================  ===============================================
-``mass``                       ∫ φ
-``structure_volume``           ∫ (1 − φ̂)/2,  φ̂ = φ clipped to [−1, 1]
-``centroid_x|y|z``             ∫ x (1 − φ̂)/2 / structure_volume
-``velocity_x|y|z``             ∫ v (1 − φ̂)/2 / structure_volume
-``gap_bottom``                 nodal: min{x_vert(a) : φ(a) ≤ 0} − min x_vert
-``gap_bottom_interp``          sub-cell estimate (see :meth:`Diagnostics.gap`)
-``gap_wall``                   nodal distance of the structure to the mesh's
-                               bounding box (an axis-aligned box domain)
-``phi_min``, ``phi_max``       nodal extrema of φ
-``kinetic_energy``             ∫ ρ(φ)|v|²/2
-``elastic_energy``             ½ ‖G(φ) tr B‖_* = ½ ∫ G(φ) tr B
-``interface_energy``           (γ/ε) ∫ W(φ) + (γε/2) ∫ |∇φ|²,  W = (φ²−1)²/4
-``total_energy``               kinetic + elastic + interface
-``total_energy_prev``          the same at level ``"nm1"`` (t^n)
-``viscous_dissipation``        ∫ 2μ(φ)|D(v)|²                   (half step)
-``ch_dissipation``             ∫ M(φ)|∇m|²                      (half step)
-``relaxation_dissipation``     ½ ‖α(φ) tr B‖_* = ½ ∫ α(φ) tr B  (half step)
-``relaxation_source``          (d/2) ∫ α(φ) ≈ (α_F d/4)(|Ω| + ∫φ₀)  (half step)
-``relaxation_net``             ½ ∫ α(φ)(tr B − d) (= the two above, subtracted
-                               without cancellation)             (half step)
-``body_force_power``           ∫ ρ(φ) f · v  (f at t^{n+1/2})    (half step)
-``trace_exchange_power``       −½ G' ∫ M(φ) ∇tr B · ∇m          (half step)
-``dissipation``                viscous + ch + relaxation_dissipation
-``energy_rate``                body force + trace exchange − viscous − ch
-                               − relaxation_net
-``energy_change``              total_energy − total_energy_prev
-``energy_balance_residual``    energy_change − Δt · energy_rate
-=============================  ===============================================
+====================================  ===============================================
+``mass``                              ∫ φ
+``structure_volume``                  ∫ (1 − φ̂)/2,  φ̂ = φ clipped to [−1, 1]
+``centroid_x|y|z``                    ∫ x (1 − φ̂)/2 / structure_volume
+``velocity_x|y|z``                    ∫ v (1 − φ̂)/2 / structure_volume
+``gap_bottom``                        nodal: min{x_vert(a) : φ(a) ≤ 0} − min x_vert
+``gap_bottom_interp``                 sub-cell estimate (see :meth:`Diagnostics.gap`)
+``gap_wall``                          nodal distance of the structure to the mesh's
+                                      bounding box (an axis-aligned box domain)
+``phi_min``, ``phi_max``              nodal extrema of φ
+``kinetic_energy``                    ∫ ρ(φ)|v|²/2
+``elastic_energy``                    ½ ‖G(φ) tr B‖_* = ½ ∫ G(φ) tr B
+``interface_energy``                  (γ/ε) ∫ W(φ) + (γε/2) ∫ |∇φ|²,  W = (φ²−1)²/4
+``total_energy``                      kinetic + elastic + interface
+``total_energy_prev``                 the same at level ``"nm1"`` (t^n)
+``viscous_dissipation``               ∫ 2μ(φ)|D(v)|²                   (half step)
+``ch_dissipation``                    ∫ M(φ)|∇m|²                      (half step)
+``relaxation_dissipation``            ½ ‖α(φ) tr B‖_* = ½ ∫ α(φ) tr B  (half step)
+``relaxation_source``                 (d/2) ∫ α(φ) ≈ (α_F d/4)(|Ω| + ∫φ₀)  (half step)
+``relaxation_net``                    ½ ∫ α(φ)(tr B − d) (= the two above, subtracted
+                                      without cancellation)             (half step)
+``body_force_power``                  ∫ ρ(φ) f · v  (f at t^{n+1/2})    (half step)
+``trace_exchange_power``              −½ G' ∫ M(φ) ∇tr B · ∇m          (half step)
+``capillary_mismatch_power``          γε ∫ (∇φ⊗∇φ):∇v − ∫ m v·∇φ       (half step)
+``elastic_divergence_power``          ½ ∫ G(φ) tr B ∇·v                (half step)
+``divergence_power``                  the sum of the two above
+``phi_div_v``                         ∫ φ ∇·v, the source of the ∫φ drift (SPEC §6.7) (half step)
+``dissipation``                       viscous + ch + relaxation_dissipation
+``energy_rate``                       body force + trace exchange − viscous − ch
+                                      − relaxation_net
+``energy_change``                     total_energy − total_energy_prev
+``energy_balance_residual``           energy_change − Δt · energy_rate
+``energy_balance_residual_discrete``  energy_balance_residual − Δt · divergence_power
+====================================  ===============================================
 
 "Vertical" is the last coordinate: y in 2D, z in 3D.
 """
@@ -192,6 +223,13 @@ class Diagnostics:
         integrands["relaxation_source"] = 0.5 * d * alpha
         integrands["relaxation_net"] = 0.5 * alpha * ufl.tr(B - I)
         integrands["body_force_power"] = mat.rho(phi) * ufl.inner(problem.body_force, v)
+        # terms that vanish for ∇·v = 0 but not for the weakly divergence-free
+        # Taylor–Hood velocity (see the module docstring, "Discrete balance")
+        integrands["capillary_mismatch_power"] = gamma * eps * ufl.inner(
+            ufl.outer(ufl.grad(phi), ufl.grad(phi)), ufl.grad(v)
+        ) - m * ufl.inner(v, ufl.grad(phi))
+        integrands["elastic_divergence_power"] = 0.5 * mat.G(phi) * ufl.tr(B) * ufl.div(v)
+        integrands["phi_div_v"] = phi * ufl.div(v)
         self.trace_exchange = problem.physics.elastic and not problem.physics.trace_term
         if self.trace_exchange:
             integrands["trace_exchange_power"] = (
@@ -203,7 +241,8 @@ class Diagnostics:
 
         # --- nodal data of φ for extrema and gaps ---------------------------------
         V_phi = problem.V_phi
-        self._map_phi = problem.map_phi
+        # (the collapse map of DOLFINx 0.11 is a list of one array: map_phi has shape (1, N))
+        self._map_phi = np.asarray(problem.map_phi).reshape(-1)
         self._coords = V_phi.tabulate_dof_coordinates()[:, :d].copy()
         gx = mesh.geometry.x[:, :d]
         lo = gx.min(axis=0) if gx.size else np.full(d, np.inf)
@@ -211,9 +250,10 @@ class Diagnostics:
         self.box_min = np.array([self.comm.allreduce(float(a), op=MPI.MIN) for a in lo])
         self.box_max = np.array([self.comm.allreduce(float(a), op=MPI.MAX) for a in hi])
         self.ymin = float(self.box_min[self.vertical])
-        # sub-cell gap: pairs of lattice-neighbour dofs of each cell (P1, P2 only:
-        # for higher degree the cell-local order of edge dofs is not the
-        # reference order on every cell; the nodal estimate is then used)
+        # sub-cell gap: pairs of lattice-neighbour dofs of each cell, P1 and P2
+        # only (there every entity carries at most one dof, so the cell-local
+        # dof order is the reference order; for k >= 3 an edge carries several
+        # dofs whose order was not checked, and only the nodal estimate is used)
         ufl_el = V_phi.ufl_element()
         degree = ufl_el.embedded_superdegree
         self._cell_dofs = V_phi.dofmap.list
@@ -257,7 +297,7 @@ class Diagnostics:
                 sel = (pa <= 0.0) != (pb <= 0.0)
                 a, b, pa, pb = a[sel], b[sel], pa[sel], pb[sel]
                 if a.size:
-                    s = pa / (pa - pb)  # φ changes sign strictly inside or at a
+                    s = pa / (pa - pb)  # in [0, 1]: the zero of the linear interpolant
                     yc = vert[a] + s * (vert[b] - vert[a])
                     interp = min(interp, float(yc.min()))
         nodal = self.comm.allreduce(nodal, op=MPI.MIN)
@@ -325,7 +365,12 @@ class Diagnostics:
         ):
             out[key] = val[key]
         out["trace_exchange_power"] = val.get("trace_exchange_power", 0.0)
-        out["dissipation"] = out["viscous_dissipation"] + out["ch_dissipation"] + out["relaxation_dissipation"]
+        for key in ("capillary_mismatch_power", "elastic_divergence_power", "phi_div_v"):
+            out[key] = val[key]
+        out["divergence_power"] = out["capillary_mismatch_power"] + out["elastic_divergence_power"]
+        out["dissipation"] = (
+            out["viscous_dissipation"] + out["ch_dissipation"] + out["relaxation_dissipation"]
+        )
         out["energy_rate"] = (
             out["body_force_power"]
             + out["trace_exchange_power"]
@@ -335,4 +380,7 @@ class Diagnostics:
         )
         out["energy_change"] = out["total_energy"] - out["total_energy_prev"]
         out["energy_balance_residual"] = out["energy_change"] - dt * out["energy_rate"]
+        out["energy_balance_residual_discrete"] = (
+            out["energy_balance_residual"] - dt * out["divergence_power"]
+        )
         return out

@@ -84,15 +84,14 @@ class LinearSolver:
             ns.normalize()
             self.nullspace = PETSc.NullSpace().create(vectors=[ns], comm=comm)
             self.A.setNullSpace(self.nullspace)
-            self.P = fem_petsc.create_matrix(self.a)
             first = comm.allgather(int(owned[0]) + self.A.getOwnershipRange()[0] if owned.size else -1)
             pin_rank = next(r for r, g in enumerate(first) if g >= 0)
             self._pin = [first[pin_rank]] if comm.rank == pin_rank else []
-            # the pressure block has no diagonal entries: add the pinned one
-            self.P.setOption(PETSc.Mat.Option.NEW_NONZERO_ALLOCATION_ERR, False)
-            for g in self._pin:
-                self.P.setValue(g, g, 0.0, addv=PETSc.InsertMode.ADD_VALUES)
-            self.P.assemble()
+            # the pressure block has no diagonal entries: the pinned one is added to
+            # the pattern of A as an explicit zero at the first assembly, and P is a
+            # same-pattern copy (inserting into an assembled-empty matrix instead
+            # costs a reallocation per row: 500 s at 1e5 unknowns)
+            self.A.setOption(PETSc.Mat.Option.NEW_NONZERO_ALLOCATION_ERR, False)
             options.update({"ksp_type": "gmres", "ksp_rtol": 1e-13, "ksp_atol": 1e-50, "ksp_max_it": 50})
         options.update(petsc_options or {})
         self.prefix = f"dfsi_{name}_{id(self)}_"
@@ -125,10 +124,16 @@ class LinearSolver:
         with self.timer(self.name, "assemble"):
             self.A.zeroEntries()
             fem_petsc.assemble_matrix(self.A, self.a, bcs=self.bcs)
+            for g in self._pin:
+                self.A.setValue(g, g, 0.0, addv=PETSc.InsertMode.INSERT_VALUES)
             self.A.assemble()
-            if self.P is not None:
-                self.P.zeroEntries()
-                self.P.axpy(1.0, self.A, structure=PETSc.Mat.Structure.SUBSET_NONZERO_PATTERN)
+            if self.nullspace is not None:
+                if self.P is None:
+                    self.P = self.A.duplicate(copy=True)
+                    self.ksp.setOperators(self.A, self.P)
+                else:
+                    self.A.copy(self.P, structure=PETSc.Mat.Structure.SAME_NONZERO_PATTERN)
+                self.P.assemble()
                 self.P.zeroRowsColumns(self._pin, diag=1.0)
             with self.b.localForm() as loc:
                 loc.set(0.0)

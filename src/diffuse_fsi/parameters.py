@@ -133,11 +133,17 @@ class SubIterationControl:
     divergence_limit: float = 1e3
     cut_steps: bool = False
     max_cuts: int = 6
+    #: absolute floor of the norm in ‖Δz‖ / max(‖z‖, floor): a field at rest
+    #: (round-off values) does not read as an O(1) relative change. In the field's
+    #: units times sqrt(volume).
+    increment_floor: float = 1e-8
 
     def __post_init__(self) -> None:
         _check_finite(self)
         _check_pos(self, "tol", "divergence_limit")
-        _check_nonneg(self, "stall_tol")
+        _check_nonneg(self, "stall_tol", "increment_floor")
+        if self.max_cuts < 0:
+            raise ParameterError(f"max_cuts must be >= 0, got {self.max_cuts!r}")
         if self.max_iter < 1:
             raise ParameterError(f"max_iter must be >= 1, got {self.max_iter!r}")
         if self.stall_window < 2:

@@ -34,7 +34,7 @@ from diffuse_fsi.forms import (
 )
 from diffuse_fsi.linalg import LinearSolver
 from diffuse_fsi.materials import MaterialLaws
-from diffuse_fsi.parameters import Discretisation, Physics, SolverOptions
+from diffuse_fsi.parameters import Discretisation, Physics, SolverOptions, SubIterationControl
 from diffuse_fsi.timing import PhaseTimer
 
 #: A field given as a UFL expression of the spatial coordinate x and time t.
@@ -43,10 +43,16 @@ SpaceTimeExpr = Callable[[Any, Any], Any]
 
 @dataclass(frozen=True)
 class VelocityDirichlet:
-    """v = ``value(x, t)`` on the facets ``facets`` (``value=None``: no-slip)."""
+    """v = ``value(x, t)`` on the facets ``facets`` (``value=None``: no-slip).
+
+    With ``component`` set, only that velocity component is prescribed (the
+    value is then a scalar expression); e.g. free slip on an axis-aligned wall
+    prescribes the normal component v·n = 0 and leaves the tangential traction free.
+    """
 
     facets: np.ndarray
     value: SpaceTimeExpr | None = None
+    component: int | None = None
 
 
 @dataclass(frozen=True)
@@ -111,6 +117,7 @@ class FSIProblem:
         pressure_nullspace: bool | None = None,
         timer: PhaseTimer | None = None,
         forcing_quadrature_degree: int = 8,
+        mass_correction: bool = False,
     ) -> None:
         self.mesh = mesh
         self.comm = mesh.comm
@@ -137,10 +144,10 @@ class FSIProblem:
         self.V_m, self.map_m = self.W_ch.sub(1).collapse()
         self.V_v, self.map_v = self.W_ns.sub(0).collapse()
         self.V_p, self.map_p = self.W_ns.sub(1).collapse()
-        self.map_phi = np.asarray(self.map_phi)
-        self.map_m = np.asarray(self.map_m)
-        self.map_v = np.asarray(self.map_v)
-        self.map_p = np.asarray(self.map_p)
+        self.map_phi = np.asarray(self.map_phi).ravel()
+        self.map_m = np.asarray(self.map_m).ravel()
+        self.map_v = np.asarray(self.map_v).ravel()
+        self.map_p = np.asarray(self.map_p).ravel()
 
         # --- fields: iterate κ+1, iterate κ, level n, level n−1 -------------
         def levels(V: fem.FunctionSpace, name: str) -> dict[str, fem.Function]:
@@ -187,18 +194,25 @@ class FSIProblem:
         self.bcs_ns: list[fem.DirichletBC] = []
         self.bcs_proj: list[fem.DirichletBC] = []
         for bc in velocity_bcs:
+            c = bc.component
+            W_sub = self.W_ns.sub(0) if c is None else self.W_ns.sub(0).sub(c)
+            V_sub = self.V_v if c is None else self.V_v.sub(c)
+            V_val = V_sub.collapse()[0] if c is not None else self.V_v
             for target, bc_list in (("half", self.bcs_ns), ("full", self.bcs_proj)):
-                g = fem.Function(self.V_v)
+                g = fem.Function(V_val)
                 expr = None
                 if bc.value is not None:
-                    expr = fem.Expression(bc.value(x, self.t), self.V_v.element.interpolation_points)
+                    expr = fem.Expression(bc.value(x, self.t), V_val.element.interpolation_points)
                 self._velocity_data.append((g, expr, target))
                 if target == "half":
-                    dofs = fem.locate_dofs_topological((self.W_ns.sub(0), self.V_v), fdim, bc.facets)
-                    bc_list.append(fem.dirichletbc(g, dofs, self.W_ns.sub(0)))
-                else:
+                    dofs = fem.locate_dofs_topological((W_sub, V_val), fdim, bc.facets)
+                    bc_list.append(fem.dirichletbc(g, dofs, W_sub))
+                elif c is None:
                     dofs = fem.locate_dofs_topological(self.V_v, fdim, bc.facets)
                     bc_list.append(fem.dirichletbc(g, dofs))
+                else:
+                    dofs = fem.locate_dofs_topological((V_sub, V_val), fdim, bc.facets)
+                    bc_list.append(fem.dirichletbc(g, dofs, V_sub))
         self.bcs_ch: list[fem.DirichletBC] = []
         self._phase_bc_dofs: list[tuple[np.ndarray, float]] = []
         for bc in phase_bcs:
@@ -212,6 +226,9 @@ class FSIProblem:
             pressure_nullspace = self._covers_boundary([bc.facets for bc in velocity_bcs])
         self.pressure_nullspace = pressure_nullspace
 
+        self.mass_correction = mass_correction
+        self.mass_target: float | None = None
+        self.increment_floor = SubIterationControl().increment_floor
         self._build_forms(forcing_quadrature_degree)
         self._build_diagnostics()
         if initial is not None:
@@ -378,6 +395,8 @@ class FSIProblem:
         dx = ufl.dx(domain=self.mesh)
         phi_n, _ = ufl.split(self.ch["n"])
         self._mass_form = fem.form(phi_n * dx)
+        self._weight = fem.Function(self.V_phi)
+        self._weight_form = fem.form(self._weight * dx)
 
     # ------------------------------------------------------------------
     def _interpolate(self, f: fem.Function, expr: Any) -> None:
@@ -410,6 +429,7 @@ class FSIProblem:
         # m at t = 0 is not needed by the scheme (it is an unknown of every
         # half step); it is left zero until the first step.
         self.dt_prev = None
+        self.mass_target = self.mass()
 
     def set_initial_exact(self, t0: float = 0.0) -> None:
         """Set levels n and n−1 from the exact solution at ``t0`` (n = 0: z^{−1} = z^0)."""
@@ -495,7 +515,9 @@ class FSIProblem:
         out = {}
         for i, name in enumerate(self._increment_forms):
             diff, norm = np.sqrt(max(total[2 * i], 0.0)), np.sqrt(max(total[2 * i + 1], 0.0))
-            out[name] = float(diff / norm) if norm > 0.0 else float(diff)
+            # relative, with an absolute floor so that a field at rest (v ~ 1e-17 of
+            # round-off) does not read as an O(1) relative change
+            out[name] = float(diff / max(norm, self.increment_floor))
         return out
 
     def finish_step(self) -> None:
@@ -510,14 +532,37 @@ class FSIProblem:
         self._set_time(self._t_n + self._dt, "full")
         self.proj_solver.solve()
         with self.timer("extrapolation", "other"):
-            ns_np1 = 2.0 * ns["new"].x.array - ns["n"].x.array  # p^{n+1} extrapolated
+            # the pressure is not a time level of the scheme: p^{n+1} is reported as
+            # p^{n+1/2} (the extrapolation 2p^{n+1/2} − p^n oscillates undamped)
+            ns_np1 = ns["new"].x.array.copy()
             ns_np1[self.map_v] = self.v_np1.x.array
             # (ex2) B^{n+1} = 2 B^{n+1/2} − B^n
             B_np1 = 2.0 * B["new"].x.array - B["n"].x.array
             for levels, new in ((ch, ch_np1), (B, B_np1), (ns, ns_np1)):
                 levels["nm1"].x.array[:] = levels["n"].x.array
                 levels["n"].x.array[:] = new
+        if self.mass_correction:
+            self.correct_mass()
         self.dt_prev = self._dt
+
+    def correct_mass(self) -> float:
+        """Restore ∫φⁿ to its initial value (SPEC §6.7): φⁿ += c·w with the
+        interface-localised weight w = (1 − φⁿ²)₊ (interpolated nodally, zero in the
+        pure phases and on φ = ±1 Dirichlet walls) and c = (∫φ⁰ − ∫φⁿ) / ∫w.
+        Returns c. The source is the ∫φ ∇·v defect of the weakly
+        divergence-free Taylor–Hood velocity."""
+        with self.timer("mass_correction", "other"):
+            if self.mass_target is None:
+                raise RuntimeError("mass_target unset: call set_initial first")
+            phi = self.ch["n"].x.array[self.map_phi]
+            w = np.clip(1.0 - phi * phi, 0.0, None)
+            self._weight.x.array[:] = w
+            integral = self.comm.allreduce(fem.assemble_scalar(self._weight_form), op=MPI.SUM)
+            if integral <= 0.0:
+                return 0.0
+            c = (self.mass_target - self.mass()) / integral
+            self.ch["n"].x.array[self.map_phi] += c * w
+            return c
 
     # --- views -------------------------------------------------------------
     def mass(self) -> float:

@@ -49,10 +49,11 @@ class FixedPointResult:
     status: str
     iterations: int
     history: list[dict[str, float]] = field(default_factory=list)
+    accept_stall: bool = True
 
     @property
     def accepted(self) -> bool:
-        return self.status in (CONVERGED, STALLED)
+        return self.status == CONVERGED or (self.status == STALLED and self.accept_stall)
 
     @property
     def last(self) -> dict[str, float]:
@@ -82,11 +83,17 @@ def _classify(history: list[float], control: SubIterationControl) -> str | None:
     if r < control.tol:
         return CONVERGED
     w = control.stall_window
-    if len(history) > w and r <= control.stall_tol:
-        # stagnation: the last w sweeps did not halve the best increment seen before them
+    if len(history) > w:
         before = min(history[:-w])
-        if min(history[-w:]) > 0.5 * before:
+        recent = min(history[-w:])
+        # stagnation at a small level: the last w sweeps gained less than 20 % on
+        # the best increment seen before them (a contraction of rate 0.9 gains 47 %)
+        if r <= control.stall_tol and recent > 0.8 * before:
             return STALLED
+        # no contraction at order one: relative increments of a geometric blow-up
+        # saturate near (q − 1)/q < 1, far below the divergence limit
+        if min(history[-w:]) >= 0.5 and recent >= before:
+            return DIVERGED
     if len(history) >= control.max_iter:
         if len(history) > w and min(history[-w:]) > 2.0 * min(history[: len(history) - w]):
             return DIVERGED
@@ -108,7 +115,7 @@ def fixed_point(problem: CoupledProblem, control: SubIterationControl) -> FixedP
         worst.append(max(inc.values()) if inc else 0.0)
         status = _classify(worst, control)
         if status is not None:
-            return FixedPointResult(status, len(history), history)
+            return FixedPointResult(status, len(history), history, control.accept_stall)
 
 
 @dataclass

@@ -46,6 +46,7 @@ def test_error_regression(serial_results, name):
 
 
 MPI_CODE = """
+import json
 from mpi4py import MPI
 from diffuse_fsi.mms import MMS_CASES, run_level
 out = {name: [run_level(case, lv).summary() for lv in LEVELS] for name, case in MMS_CASES.items()}

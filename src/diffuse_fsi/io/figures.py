@@ -65,3 +65,132 @@ def plot_norms(out: Path) -> Path:
     fig.savefig(path, dpi=150)
     plt.close(fig)
     return path
+
+
+def _load_snapshots(out: Path) -> list[dict]:
+    import numpy as np
+
+    groups: dict[int, list] = {}
+    for f in sorted((out / "snapshots").glob("snap_*_rank*.npz")):
+        step = int(f.name.split("_")[1])
+        groups.setdefault(step, []).append(np.load(f))
+    snaps = []
+    for step in sorted(groups):
+        parts = groups[step]
+        snaps.append({
+            "step": step,
+            "t": float(parts[0]["t"]),
+            "points": np.concatenate([p["points"] for p in parts]),
+            "phi": np.concatenate([p["phi"] for p in parts]),
+            "v": np.concatenate([p["v"] for p in parts]),
+        })  # fmt: skip
+    return snaps
+
+
+def _triangulation(snap: dict):
+    import matplotlib.tri as mtri
+    import numpy as np
+
+    pts = snap["points"].reshape(-1, 2)
+    tris = np.arange(pts.shape[0]).reshape(-1, 3)
+    return mtri.Triangulation(pts[:, 0], pts[:, 1], tris)
+
+
+def plot_snapshots(out: Path) -> list[Path]:
+    """φ snapshots and streamlines coloured by |v| (paper figs 4–7), one PNG each kind."""
+    import matplotlib.tri as mtri
+    import numpy as np
+
+    snaps = _load_snapshots(out)
+    if not snaps:
+        return []
+    figdir = out / "figures"
+    figdir.mkdir(exist_ok=True)
+    n = len(snaps)
+    paths = []
+    fig, axes = plt.subplots(1, n, figsize=(3.2 * n, 3.3), squeeze=False)
+    for ax, s in zip(axes[0], snaps):
+        tri = _triangulation(s)
+        cs = ax.tricontourf(tri, s["phi"].ravel(), levels=np.linspace(-1.05, 1.05, 22), cmap="coolwarm")
+        ax.tricontour(tri, s["phi"].ravel(), levels=[0.0], colors="k", linewidths=0.8)
+        ax.set_aspect("equal")
+        ax.set_title(f"t = {s['t']:.4g}")
+    fig.colorbar(cs, ax=axes[0].tolist(), shrink=0.8, label=r"$\varphi$")
+    p = figdir / "phi_snapshots.png"
+    fig.savefig(p, dpi=130)
+    plt.close(fig)
+    paths.append(p)
+
+    fig, axes = plt.subplots(1, n, figsize=(3.2 * n, 3.3), squeeze=False)
+    for ax, s in zip(axes[0], snaps):
+        tri = _triangulation(s)
+        pts = s["points"].reshape(-1, 2)
+        vx, vy = s["v"].reshape(-1, 2).T
+        lo, hi = pts.min(axis=0), pts.max(axis=0)
+        gx, gy = np.meshgrid(np.linspace(lo[0], hi[0], 80), np.linspace(lo[1], hi[1], 80))
+        ix = mtri.LinearTriInterpolator(tri, vx)(gx, gy).filled(0.0)
+        iy = mtri.LinearTriInterpolator(tri, vy)(gx, gy).filled(0.0)
+        speed = np.hypot(ix, iy)
+        if speed.max() > 0:
+            strm = ax.streamplot(gx, gy, ix, iy, color=speed, cmap="viridis", density=1.2, linewidth=0.7)
+            fig.colorbar(strm.lines, ax=ax, shrink=0.7, label="|v|")
+        ax.tricontour(tri, s["phi"].ravel(), levels=[0.0], colors="k", linewidths=0.8)
+        ax.set_aspect("equal")
+        ax.set_xlim(lo[0], hi[0])
+        ax.set_ylim(lo[1], hi[1])
+        ax.set_title(f"t = {s['t']:.4g}")
+    fig.tight_layout()
+    p = figdir / "streamlines.png"
+    fig.savefig(p, dpi=130)
+    plt.close(fig)
+    paths.append(p)
+    return paths
+
+
+def plot_timeseries(out: Path) -> Path | None:
+    """Centroid, gap, vertical velocity, energies and mass drift over time."""
+    path = out / "timeseries.csv"
+    if not path.exists():
+        return None
+    with open(path, newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    if not rows:
+        return None
+
+    def col(name: str) -> list[float]:
+        return [float(r[name]) for r in rows] if name in rows[0] else []
+
+    t = col("t")
+    panels = [
+        ("centroid_y", "structure centroid y"),
+        ("gap_bottom", "gap to bottom wall"),
+        ("velocity_y", "structure velocity y"),
+        (None, "energies"),
+        ("mass_drift_rel", r"relative drift of $\int\varphi$"),
+        ("subiterations", "sub-iterations per step"),
+    ]
+    fig, axes = plt.subplots(2, 3, figsize=(12, 6))
+    for ax, (key, title) in zip(axes.ravel(), panels):
+        if key is None:
+            for k in ("kinetic_energy", "elastic_energy", "interface_energy", "total_energy"):
+                if col(k):
+                    ax.plot(t, col(k), label=k.replace("_energy", ""))
+            ax.legend(fontsize=7)
+        elif col(key):
+            ax.plot(t, col(key))
+        ax.set_title(title, fontsize=9)
+        ax.set_xlabel("t")
+        ax.grid(True, alpha=0.3)
+    fig.tight_layout()
+    p = out / "figures" / "timeseries.png"
+    p.parent.mkdir(exist_ok=True)
+    fig.savefig(p, dpi=130)
+    plt.close(fig)
+    return p
+
+
+def plot_run(out: Path) -> list[Path]:
+    """All figures of a run directory, from its files alone."""
+    paths = plot_snapshots(out)
+    ts = plot_timeseries(out)
+    return paths + ([ts] if ts else [])

@@ -1,0 +1,190 @@
+"""From a :class:`~diffuse_fsi.config.Case` to a ready :class:`~diffuse_fsi.problem.FSIProblem`:
+mesh, walls, initial phase field, boundary conditions, materials.
+
+Built-in cases are TOML files shipped in ``diffuse_fsi/case_files/`` (copy and edit).
+"""
+
+from __future__ import annotations
+
+import math
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import ufl
+from mpi4py import MPI
+
+from diffuse_fsi import mesh as meshing
+from diffuse_fsi.config import Case, ConfigError, load_case, velocity_value
+from diffuse_fsi.parameters import SolverOptions
+from diffuse_fsi.problem import FSIProblem, InitialData, PhaseDirichlet, VelocityDirichlet
+
+_MATH = {
+    name: getattr(ufl, name)
+    for name in ("sin", "cos", "tan", "exp", "ln", "sqrt", "tanh", "sinh", "cosh", "atan", "erf")
+}
+_MATH.update({"pi": math.pi, "abs": abs, "log": ufl.ln})
+
+
+def builtin_case_files() -> dict[str, Path]:
+    """name -> path of the shipped case files."""
+    root = resources.files("diffuse_fsi") / "case_files"
+    return {Path(str(p)).stem: Path(str(p)) for p in root.iterdir() if str(p).endswith(".toml")}
+
+
+def resolve_case_path(name_or_path: str) -> Path:
+    p = Path(name_or_path)
+    if p.suffix == ".toml" or p.exists():
+        if not p.exists():
+            raise ConfigError(f"case file not found: {p}")
+        return p
+    files = builtin_case_files()
+    if name_or_path not in files:
+        raise ConfigError(f"unknown case {name_or_path!r}; built-in: {', '.join(sorted(files))} (or a .toml path)")
+    return files[name_or_path]
+
+
+def parse_expression(text: str, x: Any, t: Any, eps: float) -> Any:
+    """A UFL expression from a string of x, y, z, t, eps and the usual functions."""
+    names = dict(_MATH)
+    names.update({"x": x[0], "y": x[1], "t": t, "eps": eps})
+    if len(x) > 2:
+        names["z"] = x[2]
+    try:
+        return eval(compile(text, "<case expression>", "eval"), {"__builtins__": {}}, names)  # noqa: S307
+    except Exception as exc:  # a user typo: name it
+        raise ConfigError(f"cannot evaluate expression {text!r}: {exc}") from None
+
+
+def signed_distance_ufl(case: Case, x: Any) -> Any:
+    """Signed distance (negative inside) to the union of the bodies (ellipses: scaled radius)."""
+    d = None
+    for body in case.bodies:
+        c = body.center
+        if body.shape in ("circle", "sphere"):
+            r = ufl.sqrt(sum((x[i] - c[i]) ** 2 for i in range(len(c))))
+            di = r - body.radius
+        else:
+            a = body.semi_axes
+            rho = ufl.sqrt(sum(((x[i] - c[i]) / a[i]) ** 2 for i in range(len(c))))
+            di = (rho - 1.0) * min(a)
+        d = di if d is None else ufl.min_value(d, di)
+    return d
+
+
+def signed_distance_numpy(case: Case, x: np.ndarray) -> np.ndarray:
+    """The same on points x of shape (3, N)."""
+    d = np.full(x.shape[1], np.inf)
+    for body in case.bodies:
+        c = np.asarray(body.center)
+        k = len(c)
+        if body.shape in ("circle", "sphere"):
+            di = np.sqrt(((x[:k] - c[:, None]) ** 2).sum(axis=0)) - body.radius
+        else:
+            a = np.asarray(body.semi_axes)
+            di = (np.sqrt((((x[:k] - c[:, None]) / a[:, None]) ** 2).sum(axis=0)) - 1.0) * a.min()
+        d = np.minimum(d, di)
+    return d
+
+
+def build_mesh(case: Case, comm: MPI.Comm = MPI.COMM_WORLD) -> Any:
+    dom = case.domain
+    if dom.dim == 2:
+        msh = meshing.rectangle(comm, dom.lower, dom.upper, dom.cells, diagonal=dom.diagonal)
+    else:
+        msh = meshing.box(comm, dom.lower, dom.upper, dom.cells)
+    m = case.mesh
+    if m.boxes:
+        boxes = [(b.lower, b.upper) for b in m.boxes]
+        msh = meshing.refine_boxes(msh, boxes, min(b.h for b in m.boxes), max_rounds=m.max_rounds)
+    if m.band_h > 0 and case.bodies:
+        msh = meshing.refine_band(
+            msh, lambda x: signed_distance_numpy(case, x), m.band_width, m.band_h, max_rounds=m.max_rounds
+        )
+    return msh
+
+
+def check_resolution(case: Case, msh: Any) -> float:
+    """The mesh must resolve ε in the initial interface region (h ≤ ε / cells_per_eps)."""
+    eps = case.physics.eps
+    where = None
+    if case.bodies:
+        width = max(2.0 * eps, case.mesh.band_width)
+        where = lambda x: np.abs(signed_distance_numpy(case, x)) < width  # noqa: E731
+    try:
+        return meshing.check_resolves(
+            msh, eps, cells_per_eps=case.mesh.cells_per_eps, where=where, measure="min_edge"
+        )
+    except ValueError as exc:
+        raise ConfigError(f"mesh cannot resolve physics.eps = {eps:g}: {exc}") from None
+
+
+def build_problem(case: Case, comm: MPI.Comm = MPI.COMM_WORLD, msh: Any = None, timer: Any = None) -> FSIProblem:
+    """Mesh, boundary conditions and initial data of ``case`` -> an initialised FSIProblem."""
+    if msh is None:
+        msh = build_mesh(case, comm)
+        check_resolution(case, msh)
+    dom = case.domain
+    d = dom.dim
+    tags = meshing.tag_walls(msh, dom.lower, dom.upper)
+    fdim = msh.topology.dim - 1
+    msh.topology.create_connectivity(fdim, msh.topology.dim)
+    eps = case.physics.eps
+    walls = meshing.WALLS_2D if d == 2 else meshing.WALLS_3D
+    velocity_bcs: list[VelocityDirichlet] = []
+    phase_bcs: list[PhaseDirichlet] = []
+    for i, wall in enumerate(walls):
+        bc = case.boundary.get(wall)
+        facets = _all_wall_facets(msh, tags, wall)
+        kind = "no-slip" if bc is None else bc.velocity
+        comps = velocity_value(bc) if bc is not None else None
+        if comps is not None:
+
+            def value(x: Any, t: Any, comps: tuple[str, ...] = comps) -> Any:
+                return ufl.as_vector([parse_expression(c, x, t, eps) + 0.0 * x[0] for c in comps])
+
+            velocity_bcs.append(VelocityDirichlet(facets, value))
+        elif kind == "no-slip":
+            velocity_bcs.append(VelocityDirichlet(facets))
+        elif kind == "free-slip":
+            velocity_bcs.append(VelocityDirichlet(facets, component=i // 2))
+        if bc is not None and bc.phi == "dirichlet":
+            phase_bcs.append(PhaseDirichlet(facets, bc.phi_value))
+
+    if case.initial.phi:
+        phi0 = lambda x: parse_expression(case.initial.phi, x, 0.0, eps) + 0.0 * x[0]  # noqa: E731
+    elif case.bodies:
+        if case.initial.profile == "tanh":
+            phi0 = lambda x: ufl.tanh(signed_distance_ufl(case, x) / (math.sqrt(2.0) * eps))  # noqa: E731
+        else:
+            phi0 = lambda x: ufl.conditional(ufl.le(signed_distance_ufl(case, x), 0.0), -1.0, 1.0)  # noqa: E731
+    else:
+        phi0 = lambda x: 1.0 + 0.0 * x[0]  # noqa: E731  pure fluid
+    s = case.solvers
+    problem = FSIProblem(
+        msh,
+        case.physics,
+        initial=InitialData(phi=phi0),
+        velocity_bcs=velocity_bcs,
+        phase_bcs=phase_bcs,
+        discretisation=case.discretisation,
+        solver_options=SolverOptions(
+            cahn_hilliard=dict(s.cahn_hilliard), elastic_tensor=dict(s.elastic_tensor),
+            navier_stokes=dict(s.navier_stokes),
+        ),  # fmt: skip
+        mass_correction=case.numerics.mass_correction and bool(case.bodies or case.initial.phi),
+        timer=timer,
+    )
+    problem.increment_floor = case.subiterations.increment_floor
+    return problem
+
+
+def _all_wall_facets(msh: Any, tags: Any, wall: str) -> np.ndarray:
+    """The (owned) exterior facets of a wall; locate_dofs_topological shares the
+    constrained dofs with the other ranks."""
+    return meshing.wall_facets(msh, tags, wall)
+
+
+def load_builtin_or_file(name_or_path: str, overrides: list[str] = (), preset: str | None = None) -> Case:  # type: ignore[assignment]
+    return load_case(resolve_case_path(name_or_path), list(overrides), preset)

@@ -1,0 +1,314 @@
+"""``diffuse-fsi run``: a case from its file to fields, time series, figures and
+checkpoints. The time loop is the scheme's generator; everything here consumes it.
+
+Output directory layout::
+
+    case.toml            the resolved case (defaults < file < --set), reloadable
+    timeseries.csv       one row per step (t, sub-iterations, mass, centroid, gap, energies, ...)
+    fields/*.bp          VTX (ParaView) time series of v, p, (φ, m), B on the output cadence
+    snapshots/*.npz      φ and v at the snapshot times, per rank (figures are built from these)
+    checkpoint/          every time level the scheme needs (n and n−1), the step and time
+    figures/             PNGs (diffuse-fsi plot DIR rebuilds them from the files alone)
+    STOP                 create this file to end the run cleanly after the current step
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import signal
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from mpi4py import MPI
+
+from diffuse_fsi.config import Case, dump_toml
+from diffuse_fsi.scheme import SubIterationError, time_steps
+from diffuse_fsi.timing import PhaseTimer
+
+FIELD_GROUPS = {
+    # name: (function(s) in the problem, unit note)
+    "velocity": "v [length/time]",
+    "pressure": "p [force/area]",
+    "phase": "phi [-], m [energy/volume]",
+    "cauchy_green": "B [-]",
+}
+
+
+@dataclass
+class RunSummary:
+    steps: int
+    t: float
+    wall_s: float
+    stopped: bool
+    subiterations_mean: float
+    mass_drift_rel: float
+
+
+class _Stopper:
+    """SIGINT or a STOP file ends the run after the current step."""
+
+    def __init__(self, out: Path, comm: MPI.Comm) -> None:
+        self.out = out
+        self.comm = comm
+        self.flag = False
+        self._old = None
+        if comm.rank == 0:
+            try:
+                self._old = signal.signal(signal.SIGINT, self._handler)
+            except ValueError:  # not in the main thread
+                self._old = None
+
+    def _handler(self, signum: int, frame: Any) -> None:
+        self.flag = True
+
+    def __call__(self) -> bool:
+        local = self.flag or (self.out / "STOP").exists()
+        return bool(self.comm.allreduce(local, op=MPI.LOR))
+
+    def restore(self) -> None:
+        if self._old is not None:
+            signal.signal(signal.SIGINT, self._old)
+
+
+class Checkpoint:
+    """Every time level the scheme needs, per rank (same mesh and rank count to restart)."""
+
+    def __init__(self, directory: Path, comm: MPI.Comm) -> None:
+        self.dir = directory
+        self.comm = comm
+
+    def _file(self) -> Path:
+        return self.dir / f"rank{self.comm.rank:04d}_of_{self.comm.size:04d}.npz"
+
+    def save(self, problem: Any, step: int, t: float) -> None:
+        self.dir.mkdir(parents=True, exist_ok=True)
+        arrays = {}
+        for group, levels in (("ch", problem.ch), ("B", problem.B), ("ns", problem.ns)):
+            for key in ("n", "nm1"):
+                arrays[f"{group}_{key}"] = levels[key].x.array
+        meta = {"step": step, "t": t, "dt_prev": problem.dt_prev, "mass_target": problem.mass_target}
+        tmp = self._file().with_suffix(".tmp.npz")
+        np.savez(tmp, meta=json.dumps(meta), **arrays)
+        tmp.replace(self._file())
+        self.comm.Barrier()
+
+    def exists(self) -> bool:
+        return bool(self.comm.allreduce(self._file().exists(), op=MPI.LAND))
+
+    def load(self, problem: Any) -> tuple[int, float]:
+        if not self.exists():
+            raise FileNotFoundError(
+                f"no checkpoint for {self.comm.size} rank(s) in {self.dir} (restart with the rank count that wrote it)"
+            )
+        data = np.load(self._file())
+        for group, levels in (("ch", problem.ch), ("B", problem.B), ("ns", problem.ns)):
+            for key in ("n", "nm1"):
+                arr = data[f"{group}_{key}"]
+                if arr.shape != levels[key].x.array.shape:
+                    raise ValueError("checkpoint does not match this mesh (was the case changed?)")
+                levels[key].x.array[:] = arr
+        meta = json.loads(str(data["meta"]))
+        problem.dt_prev = meta["dt_prev"]
+        problem.mass_target = meta["mass_target"]
+        return int(meta["step"]), float(meta["t"])
+
+
+class FieldWriter:
+    """VTX (ADIOS2) time series of v, p, (φ, m), B on collapsed spaces."""
+
+    def __init__(self, problem: Any, directory: Path, suffix: str = "") -> None:
+        import basix.ufl
+        import dolfinx.fem as fem
+        from dolfinx.io import VTXWriter
+
+        self.problem = problem
+        directory.mkdir(parents=True, exist_ok=True)
+        p = problem
+        d = p.dim
+        self.v = fem.Function(p.V_v, name="v")
+        self.p = fem.Function(p.V_p, name="p")
+        self.phi = fem.Function(p.V_phi, name="phi")
+        self.m = fem.Function(p.V_m, name="m")
+        V_Bfull = fem.functionspace(p.mesh, basix.ufl.element("Lagrange", p.mesh.basix_cell(), p.disc.degree_B, shape=(d, d)))
+        self.B = fem.Function(V_Bfull, name="B")
+        self._B_expr = fem.Expression(p.B["n"], V_Bfull.element.interpolation_points)
+        comm = p.comm
+        self.writers = [
+            VTXWriter(comm, directory / f"velocity{suffix}.bp", [self.v], engine="BP4"),
+            VTXWriter(comm, directory / f"pressure{suffix}.bp", [self.p], engine="BP4"),
+            VTXWriter(comm, directory / f"phase{suffix}.bp", [self.phi, self.m], engine="BP4"),
+            VTXWriter(comm, directory / f"cauchy_green{suffix}.bp", [self.B], engine="BP4"),
+        ]
+
+    def write(self, t: float) -> None:
+        p = self.problem
+        self.v.x.array[:] = p.ns["n"].x.array[p.map_v]
+        self.p.x.array[:] = p.ns["n"].x.array[p.map_p]
+        self.phi.x.array[:] = p.ch["n"].x.array[p.map_phi]
+        self.m.x.array[:] = p.ch["n"].x.array[p.map_m]
+        self.B.interpolate(self._B_expr)
+        for w in self.writers:
+            w.write(t)
+
+    def close(self) -> None:
+        for w in self.writers:
+            w.close()
+
+
+def write_snapshot(problem: Any, directory: Path, t: float, step: int) -> None:
+    """φ and v at the mesh vertices of the owned cells of this rank (2D figures)."""
+    directory.mkdir(parents=True, exist_ok=True)
+    import dolfinx.fem as fem
+    import ufl
+
+    msh = problem.mesh
+    tdim = msh.topology.dim
+    n_owned = msh.topology.index_map(tdim).size_local
+    cells = msh.geometry.dofmaps[0][:n_owned, : tdim + 1]
+    x = msh.geometry.x
+    V1 = fem.functionspace(msh, ("Lagrange", 1))
+    V1v = fem.functionspace(msh, ("Lagrange", 1, (problem.dim,)))
+    phi1 = fem.Function(V1)
+    v1 = fem.Function(V1v)
+    phi1.interpolate(fem.Expression(ufl.split(problem.ch["n"])[0], V1.element.interpolation_points))
+    v1.interpolate(fem.Expression(ufl.split(problem.ns["n"])[0], V1v.element.interpolation_points))
+    # geometry nodes -> P1 dofs: evaluate through the cell-wise dof maps
+    cell_dofs = V1.dofmap.list[:n_owned]
+    phi_c = phi1.x.array[cell_dofs]
+    v_c = v1.x.array.reshape(-1, problem.dim)[cell_dofs]
+    pts = x[cells][:, :, :2]
+    np.savez_compressed(
+        directory / f"snap_{step:07d}_rank{msh.comm.rank:04d}.npz",
+        t=t, step=step, points=pts, phi=phi_c, v=v_c,
+    )  # fmt: skip
+
+
+def run(
+    case: Case,
+    out: Path,
+    *,
+    restart: bool = False,
+    end_time: float | None = None,
+    quiet: bool = False,
+    comm: MPI.Comm = MPI.COMM_WORLD,
+) -> RunSummary:
+    """Run ``case`` into ``out`` (continuing from its checkpoint with ``restart``)."""
+    from diffuse_fsi.cases import build_problem
+    from diffuse_fsi.diagnostics import Diagnostics
+
+    root = comm.rank == 0
+    out = Path(out)
+    if root:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "case.toml").write_text(dump_toml(case))
+        stop_file = out / "STOP"
+        if stop_file.exists():
+            stop_file.unlink()
+    comm.Barrier()
+    timer = PhaseTimer()
+    t_wall = time.perf_counter()
+    problem = build_problem(case, comm, timer=timer)
+    diagnostics = Diagnostics(problem)
+    ckpt = Checkpoint(out / "checkpoint", comm)
+    step0, t0 = 0, 0.0
+    csv_path = out / "timeseries.csv"
+    if restart:
+        step0, t0 = ckpt.load(problem)
+        if root and csv_path.exists():
+            _truncate_csv(csv_path, step0)
+    t_end = case.time.end if end_time is None else end_time
+    writer = FieldWriter(problem, out / "fields", suffix="" if step0 == 0 else f"_from{step0:07d}") if case.output.fields else None
+    snapshots = sorted(case.output.snapshots)
+    snap_done = {s for s in snapshots if s < t0 - 1e-12}
+    stopper = _Stopper(out, comm)
+    csv_file = None
+    csv_writer = None
+    bar = None
+    iters: list[int] = []
+    mass0 = problem.mass_target
+    if step0 == 0:
+        if writer is not None:
+            writer.write(0.0)
+        if 0.0 in snapshots:
+            write_snapshot(problem, out / "snapshots", 0.0, 0)
+            snap_done.add(0.0)
+    if root and not quiet:
+        from tqdm import tqdm
+
+        bar = tqdm(total=max(int(round((t_end - t0) / case.time.dt)), 0), unit="step", desc=case.case.name)
+    step, t = step0, t0
+    stopped = False
+    try:
+        for info in time_steps(problem, dt=case.time.dt, t_end=t_end, t0=t0, step0=step0,
+                               control=case.subiterations, should_stop=stopper):  # fmt: skip
+            step, t = info.step, info.t
+            iters.append(info.subiterations)
+            row = {"step": info.step, "t": info.t, "dt": info.dt, "subiterations": info.subiterations,
+                   "status": info.status, "cuts": info.cuts}  # fmt: skip
+            row.update(diagnostics(info.dt))
+            row["mass_drift_rel"] = (row["mass"] - mass0) / abs(mass0) if mass0 else row["mass"] - mass0
+            if root:
+                if csv_writer is None:
+                    new = not csv_path.exists() or step0 == 0
+                    csv_file = open(csv_path, "w" if new else "a", newline="")
+                    csv_writer = csv.DictWriter(csv_file, fieldnames=list(row))
+                    if new:
+                        csv_writer.writeheader()
+                csv_writer.writerow(row)
+                csv_file.flush()  # type: ignore[union-attr]
+            if writer is not None and case.output.fields_every and step % case.output.fields_every == 0:
+                writer.write(t)
+            for s in snapshots:
+                if s not in snap_done and t >= s - 0.5 * info.dt:
+                    write_snapshot(problem, out / "snapshots", t, step)
+                    snap_done.add(s)
+            if case.output.checkpoint_every and step % case.output.checkpoint_every == 0:
+                ckpt.save(problem, step, t)
+            if bar is not None:
+                bar.set_postfix(t=f"{t:.4g}", subit=info.subiterations, gap=f"{row.get('gap_bottom', float('nan')):.3g}")
+                bar.update(1)
+        stopped = stopper.flag or t < t_end - 1e-9 * case.time.dt
+    except SubIterationError as exc:
+        ckpt.save(problem, step, t)  # the last accepted state
+        if root:
+            (out / "FAILED").write_text(str(exc) + "\n")
+        raise
+    finally:
+        stopper.restore()
+        if bar is not None:
+            bar.close()
+        if csv_file is not None:
+            csv_file.close()
+        if writer is not None:
+            writer.close()
+    ckpt.save(problem, step, t)
+    if root:
+        (out / "timings.json").write_text(json.dumps(timer.as_dict(), indent=2))
+    if case.output.figures and root and problem.dim == 2:
+        from diffuse_fsi.io.figures import plot_run
+
+        plot_run(out)
+    mass = problem.mass()
+    return RunSummary(
+        steps=step - step0,
+        t=t,
+        wall_s=time.perf_counter() - t_wall,
+        stopped=stopped,
+        subiterations_mean=float(np.mean(iters)) if iters else 0.0,
+        mass_drift_rel=(mass - mass0) / abs(mass0) if mass0 else mass - mass0,
+    )
+
+
+def _truncate_csv(path: Path, step: int) -> None:
+    with open(path, newline="") as fh:
+        rows = list(csv.DictReader(fh))
+        fields = rows[0].keys() if rows else []
+    keep = [r for r in rows if int(r["step"]) <= step]
+    with open(path, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(fields))
+        w.writeheader()
+        w.writerows(keep)

@@ -1,0 +1,355 @@
+"""Algorithm 1's loops (diffuse_fsi.scheme) driven by cheap fake problems.
+
+A fake implements the CoupledProblem protocol on a few scalars, one per field
+("v", "phi", "B"). Per step it solves x' = 1 (so that x^n = t^n when every step is
+accepted once); a sweep is the affine contraction
+
+    x_{κ+1} = x* + rate (x_κ − x*),      x* = x^n + Δt,
+
+started from the prediction x_(0) = x^n (+ ``offset``), so the relative increments
+|x_{κ+1} − x_κ| / |x_{κ+1}| fall geometrically at ``rate`` (or grow, rate > 1).
+A ``floor`` adds an alternating perturbation of that relative size to each sweep
+(round-off noise: the increments stagnate there).
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from typing import Callable
+
+import pytest
+
+from diffuse_fsi.parameters import SubIterationControl
+from diffuse_fsi.scheme import (
+    CONVERGED,
+    DIVERGED,
+    MAX_ITER,
+    STALLED,
+    SubIterationError,
+    fixed_point,
+    time_steps,
+)
+
+
+class FakeProblem:
+    def __init__(
+        self,
+        rates: dict[str, float] | Callable[[float], dict[str, float]],
+        *,
+        offset: float = 0.0,
+        floor: float = 0.0,
+        x0: float = 1.0,
+        relative: bool = True,
+        log_calls: bool = False,
+    ) -> None:
+        self._rates = rates
+        self.offset = offset
+        self.floor = floor
+        self.relative = relative
+        self.names = list(rates(1.0) if callable(rates) else rates)
+        self.x_n = {k: x0 for k in self.names}
+        self.prev = dict(self.x_n)
+        self.new = dict(self.x_n)
+        self.calls: list[str] = []
+        self.log_calls = log_calls
+        self.prepared: list[tuple[float, float]] = []
+        self.finished = 0
+        self.sweep = 0
+
+    def _log(self, what: str) -> None:
+        if self.log_calls:
+            self.calls.append(what)
+
+    # --- the protocol ---------------------------------------------------------
+    def prepare_step(self, t_n: float, dt: float) -> None:
+        self._log("prepare_step")
+        self.prepared.append((t_n, dt))
+        self.dt = dt
+        self.rates = self._rates(dt) if callable(self._rates) else self._rates
+
+    def predict(self) -> None:
+        self._log("predict")
+        self.new = {k: self.x_n[k] + self.offset for k in self.names}
+        self.sweep = 0
+
+    def store_iterate(self) -> None:
+        self._log("store_iterate")
+        self.prev = dict(self.new)
+
+    def substeps(self):
+        return [(name, self._solver(name)) for name in self.names]
+
+    def _solver(self, name: str) -> Callable[[], None]:
+        def solve() -> None:
+            self._log(name)
+            target = self.x_n[name] + self.dt
+            x = target + self.rates[name] * (self.prev[name] - target)
+            if self.floor:
+                x += self.floor * (-1) ** self.sweep * (1.0 + 0.3 * math.sin(self.sweep)) * abs(target)
+            self.new[name] = x
+            if name == self.names[-1]:
+                self.sweep += 1
+
+        return solve
+
+    def increments(self) -> dict[str, float]:
+        self._log("increments")
+        out = {}
+        for k in self.names:
+            diff = abs(self.new[k] - self.prev[k])
+            out[k] = diff / abs(self.new[k]) if self.relative else diff
+        return out
+
+    def finish_step(self) -> None:
+        self._log("finish_step")
+        self.x_n = dict(self.new)
+        self.finished += 1
+
+
+def predicted_sweeps(rate: float, e0: float, x_star: float, tol: float) -> int:
+    """First κ ≥ 1 with rate^{κ−1} (1 − rate) e0 / |x*| < tol (the increment of
+    sweep κ for x_κ − x* = rate^κ e0, up to |x_κ| ≈ |x*|)."""
+    return math.floor(math.log(tol * abs(x_star) / ((1.0 - rate) * e0)) / math.log(rate)) + 2
+
+
+# --- the sub-iteration loop --------------------------------------------------
+def test_protocol_call_order():
+    """prepare → predict → (store, CH, B, NS, increments)× κ → finish, once per step."""
+    fake = FakeProblem({"phi": 0.0, "B": 0.0, "v": 0.0}, log_calls=True)
+    infos = list(time_steps(fake, dt=0.5, t_end=1.0))
+    sweep = ["store_iterate", "phi", "B", "v", "increments"]
+    one_step = ["prepare_step", "predict", *sweep, *sweep, "finish_step"]
+    assert fake.calls == one_step * 2
+    assert [i.subiterations for i in infos] == [2, 2]  # exact after 1 sweep, increment 0 after 2
+    assert [i.status for i in infos] == [CONVERGED, CONVERGED]
+
+
+@pytest.mark.parametrize("rate", [0.1, 0.5, 0.8])
+def test_contraction_converges_in_predicted_sweeps(rate):
+    """The slowest field sets the count, which is log(tol / ((1 − r) e0)) / log r + 2
+    within one sweep (≈ log(tol)/log(r) plus a constant)."""
+    tol = 1e-8
+    control = SubIterationControl(tol=tol, max_iter=200)
+    fake = FakeProblem({"v": rate, "phi": rate**2, "B": 0.5 * rate}, x0=1.0)
+    dt = 0.5
+    infos = list(time_steps(fake, dt=dt, t_end=1.0, control=control))
+    expected = predicted_sweeps(rate, e0=dt, x_star=1.0 + dt, tol=tol)
+    for info in infos:
+        assert info.status == CONVERGED
+        assert abs(info.subiterations - expected) <= 1
+        assert max(info.increments.values()) < tol
+        assert info.increments["v"] == max(info.increments.values())
+    # log(tol)/log(rate) = 8.0, 26.6, 82.6 for rate 0.1, 0.5, 0.8 is the leading
+    # term; the counts are 9, 25, 72 (the constant log((1 − r) e0/x*)/log(r) + 2)
+    assert infos[0].subiterations == pytest.approx(math.log(tol) / math.log(rate), rel=0.15)
+    # x' = 1 integrated to t = 1; each step's error is ≈ tol/(1 − rate) · x*
+    assert fake.x_n["v"] == pytest.approx(2.0, abs=2e-7)
+
+
+def test_slow_contraction_is_not_taken_for_a_stall():
+    """rate 0.85 passes the stall band (increments ≤ stall_tol for > stall_window
+    sweeps) without being classified STALLED: over 6 sweeps it shrinks by
+    0.85^6 = 0.38 < 1/2."""
+    control = SubIterationControl(tol=1e-10, max_iter=300)
+    result = fixed_point(_prepared(FakeProblem({"v": 0.85})), control)
+    assert result.status == CONVERGED
+    worst = [max(h.values()) for h in result.history]
+    assert sum(1e-10 <= w <= control.stall_tol for w in worst) > control.stall_window
+    assert worst[-1] < 1e-10
+
+
+def _prepared(fake: FakeProblem, t: float = 0.0, dt: float = 0.5) -> FakeProblem:
+    fake.prepare_step(t, dt)
+    return fake
+
+
+def test_stall_at_round_off_is_accepted_and_reported():
+    """Increments stagnating at ~1e-7 (< stall_tol = 1e-6, > tol = 1e-8): status
+    STALLED after stall_window sweeps at the floor, and the step is accepted."""
+    control = SubIterationControl(tol=1e-8, stall_tol=1e-6, stall_window=6)
+    fake = FakeProblem({"v": 0.1, "phi": 0.1, "B": 0.1}, floor=5e-8)
+    infos = list(time_steps(fake, dt=0.5, t_end=1.0, control=control))
+    assert [i.status for i in infos] == [STALLED, STALLED]
+    assert fake.finished == 2
+    for info in infos:
+        worst = max(info.increments.values())
+        assert 1e-8 < worst < 1e-6  # measured 9.1e-8
+        # the floor is reached after ~7 sweeps (0.1 per sweep from 0.5/1.5), and
+        # stall_window = 6 sweeps at the floor are needed to call it a stall
+        # (measured: 14 sweeps)
+        assert 7 + 6 <= info.subiterations <= 7 + 6 + 2
+    assert fake.x_n["v"] == pytest.approx(2.0, abs=1e-6)
+
+
+def test_stall_above_stall_tol_is_not_accepted():
+    """The same stagnation at 1e-4 (> stall_tol) is not a round-off stall: the
+    loop runs to max_iter and the step fails."""
+    control = SubIterationControl(tol=1e-8, stall_tol=1e-6, max_iter=30)
+    fake = FakeProblem({"v": 0.1}, floor=5e-5)
+    with pytest.raises(SubIterationError) as err:
+        list(time_steps(fake, dt=0.5, t_end=1.0, control=control))
+    assert err.value.result.status == MAX_ITER
+    assert err.value.result.iterations == 30
+    assert fake.finished == 0
+
+
+def test_stall_is_rejected_when_accept_stall_is_false():
+    control = SubIterationControl(tol=1e-8, stall_tol=1e-6, accept_stall=False)
+    fake = FakeProblem({"v": 0.1}, floor=5e-8)
+    with pytest.raises(SubIterationError, match="stalled"):
+        list(time_steps(fake, dt=0.5, t_end=1.0, control=control))
+
+
+def test_divergence_raises_naming_step_time_and_increments():
+    """A growing iteration (rate 2, prediction off by 1e-3) in the third step:
+    relative increments grow from 7e-4 to (rate − 1)/rate = 0.5 and saturate
+    there, so the limit (1e3) is never crossed; the rule "no contraction at order
+    one over stall_window sweeps" classifies it DIVERGED well before max_iter."""
+    control = SubIterationControl(max_iter=50)
+
+    finished = [0]
+
+    def rates(dt: float) -> dict[str, float]:  # grows in the third step only
+        return {"v": 2.0 if finished[0] == 2 else 0.1, "phi": 0.1}
+
+    class Fake(FakeProblem):
+        def finish_step(self) -> None:
+            super().finish_step()
+            finished[0] = self.finished
+
+    fake = Fake(rates)
+    steps = time_steps(fake, dt=0.1, t_end=1.0, control=control)
+    assert [next(steps).step, next(steps).step] == [1, 2]
+    fake.offset = 1e-3
+    with pytest.raises(SubIterationError) as err:
+        next(steps)
+    e = err.value
+    assert (e.step, e.t, e.dt) == (3, pytest.approx(0.2), 0.1)
+    assert e.result.status == DIVERGED
+    assert e.result.iterations < 50  # no contraction at order one: detected early
+    assert 0.5 <= e.result.last["v"] < 0.6  # approaching (rate − 1)/rate = 0.5 from above
+    message = str(e)
+    assert message.startswith(
+        f"step 3 (t = 0.2 -> 0.3, dt = 0.1): sub-iterations diverged after {e.result.iterations} sweeps"
+    )
+    assert re.search(r"v=[45]\.\d{3}e-01", message) and re.search(r"phi=\d\.\d{3}e[+-]\d\d", message)
+    assert fake.finished == 2
+
+
+def test_geometric_divergence_is_called_diverged():
+    """rate 3 from a poor prediction: the iterate grows like 3^κ (7e23 after 50
+    sweeps) but the relative increments are 2/3 from the first sweep on."""
+    result = fixed_point(_prepared(FakeProblem({"v": 3.0}), dt=0.3), SubIterationControl())
+    assert abs(result.last["v"] - 2.0 / 3.0) < 1e-12
+    assert result.status == DIVERGED
+
+
+@pytest.mark.parametrize("increment, iterations", [(float("nan"), 3), (float("inf"), 3), (5e3, 3)])
+def test_divergence_is_detected_at_once(increment, iterations):
+    """A non-finite increment, or one above divergence_limit = 1e3, stops the loop
+    in the sweep where it appears."""
+    control = SubIterationControl()
+
+    class Blowup(FakeProblem):
+        def increments(self):
+            out = super().increments()
+            if self.sweep >= iterations:
+                out["v"] = increment
+            return out
+
+    fake = Blowup({"v": 0.5, "phi": 0.5})
+    result = fixed_point(_prepared(fake), control)
+    assert result.status == DIVERGED
+    assert result.iterations == iterations
+    assert not result.accepted
+
+
+def test_oscillation_runs_to_max_iter():
+    """rate −1: the iterate flips between two values, increments stay at the same
+    level (neither contracting nor growing): MAX_ITER, not DIVERGED."""
+    control = SubIterationControl(max_iter=20)
+    result = fixed_point(_prepared(FakeProblem({"v": -1.0}, offset=0.1)), control)
+    assert result.status == MAX_ITER
+    assert result.iterations == 20
+    with pytest.raises(SubIterationError, match=r"sub-iterations max_iter after 20 sweeps"):
+        list(time_steps(FakeProblem({"v": -1.0}, offset=0.1), dt=0.5, t_end=1.0, control=control))
+
+
+# --- time stepping -------------------------------------------------------------
+def converges_if_small(dt_crit: float) -> Callable[[float], dict[str, float]]:
+    """Contracts (rate 0.2) only for Δt ≤ dt_crit, else grows (rate 1.5)."""
+    return lambda dt: {"v": 0.2 if dt <= dt_crit * (1 + 1e-12) else 1.5, "phi": 0.2}
+
+
+def test_step_cutting_halves_until_convergence_and_reaches_t_end():
+    control = SubIterationControl(max_iter=12, cut_steps=True, max_cuts=6)
+    fake = FakeProblem(converges_if_small(0.03), offset=1e-2)
+    infos = list(time_steps(fake, dt=0.1, t_end=0.2, control=control))
+    # every step starts again from min(dt, t_end − t) and is halved until it is
+    # <= 0.03: 0.1 -> 0.05 -> 0.025 five times (t = 0 .. 0.125), then
+    # 0.075 -> 0.0375 -> 0.01875, 0.05625 -> 0.028125, and the rest, 0.028125, as is
+    assert [i.cuts for i in infos] == [2] * 5 + [2, 1, 0]
+    assert [i.dt for i in infos] == pytest.approx([0.025] * 5 + [0.01875, 0.028125, 0.028125], abs=1e-15)
+    assert [i.step for i in infos] == list(range(1, 9))
+    assert infos[-1].t == pytest.approx(0.2, abs=1e-14)
+    assert sum(i.dt for i in infos) == pytest.approx(0.2, abs=1e-14)
+    assert all(i.status == CONVERGED for i in infos)
+    assert fake.prepared[:4] == [(0.0, 0.1), (0.0, 0.05), (0.0, 0.025), (0.025, 0.1)]
+    assert len(fake.prepared) == 6 * 3 + 2 + 1
+    assert fake.finished == 8  # a failed attempt is never extrapolated
+    assert fake.x_n["v"] == pytest.approx(1.2, abs=1e-7)  # x' = 1 from x = 1 to t = 0.2 (to ~tol per step)
+
+
+def test_step_cutting_gives_up_after_max_cuts():
+    control = SubIterationControl(max_iter=12, cut_steps=True, max_cuts=2)
+    fake = FakeProblem(converges_if_small(1e-3), offset=1e-2)
+    with pytest.raises(SubIterationError) as err:
+        list(time_steps(fake, dt=0.1, t_end=0.2, control=control))
+    assert [dt for _, dt in fake.prepared] == [0.1, 0.05, 0.025]
+    assert err.value.dt == 0.025 and err.value.step == 1
+    assert "dt = 0.025" in str(err.value)
+
+
+def test_without_cut_steps_the_first_failure_raises():
+    control = SubIterationControl(max_iter=12, cut_steps=False)
+    fake = FakeProblem(converges_if_small(0.03), offset=1e-2)
+    with pytest.raises(SubIterationError):
+        list(time_steps(fake, dt=0.1, t_end=0.2, control=control))
+    assert [dt for _, dt in fake.prepared] == [0.1]
+
+
+@pytest.mark.parametrize(
+    "dt, t_end, dts",
+    [
+        (0.3, 1.0, [0.3, 0.3, 0.3, 0.1]),
+        (0.25, 0.6, [0.25, 0.25, 0.1]),
+        (0.1, 0.3, [0.1, 0.1, 0.1]),  # 0.1+0.1+0.1 = 0.30000000000000004: no sliver step
+        (0.7, 0.5, [0.5]),
+    ],
+)
+def test_last_step_lands_on_t_end(dt, t_end, dts):
+    fake = FakeProblem({"v": 0.1})
+    infos = list(time_steps(fake, dt=dt, t_end=t_end))
+    assert [i.dt for i in infos] == pytest.approx(dts, abs=1e-15)
+    assert infos[-1].t == pytest.approx(t_end, abs=1e-15)
+    assert [t for t, _ in fake.prepared] == pytest.approx([0.0, *[i.t for i in infos[:-1]]], abs=1e-15)
+
+
+def test_restart_offsets_and_should_stop():
+    fake = FakeProblem({"v": 0.1})
+    calls = []
+
+    def should_stop() -> bool:
+        calls.append(1)
+        return len(calls) == 2
+
+    infos = list(time_steps(fake, dt=0.1, t_end=2.0, t0=0.5, step0=10, should_stop=should_stop))
+    assert [(i.step, round(i.t, 12)) for i in infos] == [(11, 0.6), (12, 0.7)]
+    assert fake.finished == 2
+
+
+@pytest.mark.parametrize("dt", [0.0, -0.1])
+def test_non_positive_dt_is_rejected(dt):
+    with pytest.raises(ValueError, match="dt must be > 0"):
+        next(time_steps(FakeProblem({"v": 0.1}), dt=dt, t_end=1.0))
