@@ -88,12 +88,19 @@ def _load_snapshots(out: Path) -> list[dict]:
 
 
 def _triangulation(snap: dict):
+    """A valid (shared-vertex) triangulation of the per-cell snapshot data, and the
+    vertex values of φ and v (continuous P1, so duplicates agree)."""
     import matplotlib.tri as mtri
     import numpy as np
 
     pts = snap["points"].reshape(-1, 2)
-    tris = np.arange(pts.shape[0]).reshape(-1, 3)
-    return mtri.Triangulation(pts[:, 0], pts[:, 1], tris)
+    key = np.round(pts, 12)
+    uniq, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
+    tris = inverse.reshape(-1, 3)
+    tri = mtri.Triangulation(uniq[:, 0], uniq[:, 1], tris)
+    phi = snap["phi"].ravel()[first]
+    v = snap["v"].reshape(-1, 2)[first]
+    return tri, phi, v
 
 
 def plot_snapshots(out: Path) -> list[Path]:
@@ -110,9 +117,9 @@ def plot_snapshots(out: Path) -> list[Path]:
     paths = []
     fig, axes = plt.subplots(1, n, figsize=(3.2 * n, 3.3), squeeze=False)
     for ax, s in zip(axes[0], snaps):
-        tri = _triangulation(s)
-        cs = ax.tricontourf(tri, s["phi"].ravel(), levels=np.linspace(-1.05, 1.05, 22), cmap="coolwarm")
-        ax.tricontour(tri, s["phi"].ravel(), levels=[0.0], colors="k", linewidths=0.8)
+        tri, phi, _ = _triangulation(s)
+        cs = ax.tricontourf(tri, phi, levels=np.linspace(-1.05, 1.05, 22), cmap="coolwarm", extend="both")
+        ax.tricontour(tri, phi, levels=[0.0], colors="k", linewidths=0.8)
         ax.set_aspect("equal")
         ax.set_title(f"t = {s['t']:.4g}")
     fig.colorbar(cs, ax=axes[0].tolist(), shrink=0.8, label=r"$\varphi$")
@@ -123,9 +130,9 @@ def plot_snapshots(out: Path) -> list[Path]:
 
     fig, axes = plt.subplots(1, n, figsize=(3.2 * n, 3.3), squeeze=False)
     for ax, s in zip(axes[0], snaps):
-        tri = _triangulation(s)
+        tri, phi, v = _triangulation(s)
         pts = s["points"].reshape(-1, 2)
-        vx, vy = s["v"].reshape(-1, 2).T
+        vx, vy = v.T
         lo, hi = pts.min(axis=0), pts.max(axis=0)
         gx, gy = np.meshgrid(np.linspace(lo[0], hi[0], 80), np.linspace(lo[1], hi[1], 80))
         ix = mtri.LinearTriInterpolator(tri, vx)(gx, gy).filled(0.0)
@@ -134,7 +141,7 @@ def plot_snapshots(out: Path) -> list[Path]:
         if speed.max() > 0:
             strm = ax.streamplot(gx, gy, ix, iy, color=speed, cmap="viridis", density=1.2, linewidth=0.7)
             fig.colorbar(strm.lines, ax=ax, shrink=0.7, label="|v|")
-        ax.tricontour(tri, s["phi"].ravel(), levels=[0.0], colors="k", linewidths=0.8)
+        ax.tricontour(tri, phi, levels=[0.0], colors="k", linewidths=0.8)
         ax.set_aspect("equal")
         ax.set_xlim(lo[0], hi[0])
         ax.set_ylim(lo[1], hi[1])

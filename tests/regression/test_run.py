@@ -1,0 +1,70 @@
+"""The run command on a coarse falling ball: CLI smoke test, restart equivalence,
+mass conservation with the mass correction, the resolution check."""
+
+from __future__ import annotations
+
+import csv
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from diffuse_fsi.cases import builtin_case_files
+from diffuse_fsi.config import load_case
+from diffuse_fsi.runner import run
+
+COARSE = [
+    "domain.cells=[12, 12]", "mesh.boxes=[]", "physics.eps=0.1", "time.dt=2e-4",
+    "output.fields_every=2", "output.checkpoint_every=2", "output.snapshots=[0.0, 0.0008]",
+    "output.figures=false",
+]  # fmt: skip
+
+
+def _rows(path: Path) -> list[dict[str, str]]:
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def test_restart_equals_uninterrupted(tmp_path):
+    case = load_case(builtin_case_files()["falling-ball-case1"], COARSE + ["time.end=0.0008"])
+    full = run(case, tmp_path / "full", quiet=True)
+    assert full.steps == 4
+    part = tmp_path / "part"
+    run(case, part, end_time=0.0004, quiet=True)
+    run(case, part, restart=True, quiet=True)
+    a, b = _rows(tmp_path / "full" / "timeseries.csv"), _rows(part / "timeseries.csv")
+    assert [r["step"] for r in b] == ["1", "2", "3", "4"]
+    for ra, rb in zip(a, b):
+        for key in ("mass", "centroid_y", "velocity_y", "kinetic_energy", "gap_bottom"):
+            va, vb = float(ra[key]), float(rb[key])
+            assert vb == pytest.approx(va, rel=1e-10, abs=1e-14), (ra["step"], key)
+    # the ball falls; ∫φ is held by the mass correction to round-off
+    assert float(a[-1]["velocity_y"]) < 0.0
+    assert max(abs(float(r["mass_drift_rel"])) for r in a) < 1e-12
+    assert (part / "case.toml").exists()
+
+
+def test_cli_smoke_and_errors(tmp_path):
+    exe = [sys.executable, "-m", "diffuse_fsi.cli"]
+    out = tmp_path / "cli"
+    sets = sum((["--set", s] for s in COARSE), [])
+    proc = subprocess.run(exe + ["run", "falling-ball-case1", "--out", str(out), "--end-time", "0.0004", "--quiet",
+                                 *sets, "--set", "output.figures=true"],
+                          capture_output=True, text=True, timeout=600)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert len(_rows(out / "timeseries.csv")) == 2
+    assert (out / "figures" / "phi_snapshots.png").exists()
+    assert (out / "fields" / "velocity.bp").exists()
+    # bad input: one line, exit 2, nothing computed
+    for args, needle in (
+        (["run", "no-such-case"], "unknown case"),
+        (["run", "falling-ball-case1", "--set", "physics.mu_S=-1"], "mu_S"),
+        (["run", "falling-ball-case1", "--set", "domain.cells=[8, 8]", "--set", "mesh.boxes=[]"], "cannot resolve"),
+        (["convergence", "mms-case9"], "unknown case"),
+        (["convergence", "mms-case1", "--levels", "2,1"], "--levels"),
+    ):
+        proc = subprocess.run(exe + args + ["--out", str(tmp_path / "x")] if args[0] == "run" else exe + args,
+                              capture_output=True, text=True, timeout=120)  # fmt: skip
+        assert proc.returncode == 2, (args, proc.stderr)
+        assert needle in proc.stderr and proc.stderr.count("\n") == 1, proc.stderr
