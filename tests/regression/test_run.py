@@ -68,3 +68,31 @@ def test_cli_smoke_and_errors(tmp_path):
                               capture_output=True, text=True, timeout=120)  # fmt: skip
         assert proc.returncode == 2, (args, proc.stderr)
         assert needle in proc.stderr and proc.stderr.count("\n") == 1, proc.stderr
+
+
+MPI_RUN = """
+import csv, json, sys
+from mpi4py import MPI
+from diffuse_fsi.cases import builtin_case_files
+from diffuse_fsi.config import load_case
+from diffuse_fsi.runner import run
+case = load_case(builtin_case_files()["falling-ball-case1"], COARSE + ["time.end=0.0008"])
+run(case, OUT, quiet=True)
+if MPI.COMM_WORLD.rank == 0:
+    print(json.dumps(list(csv.DictReader(open(OUT + "/timeseries.csv")))))
+"""
+
+
+@pytest.mark.mpi
+def test_run_under_mpi_matches_serial(tmp_path, mpi_runner):
+    """The same run on 2 ranks: same sub-iteration counts, diagnostics to 1e-10 (measured 1e-13)."""
+    case = load_case(builtin_case_files()["falling-ball-case1"], COARSE + ["time.end=0.0008"])
+    run(case, tmp_path / "serial", quiet=True)
+    serial = _rows(tmp_path / "serial" / "timeseries.csv")
+    code = f"COARSE = {COARSE!r}\nOUT = {str(tmp_path / 'mpi')!r}\n" + MPI_RUN
+    parallel = mpi_runner(code)
+    assert len(parallel) == len(serial) == 4
+    for rp, rs in zip(parallel, serial):
+        assert rp["subiterations"] == rs["subiterations"]
+        for key in ("mass", "centroid_y", "velocity_y", "kinetic_energy", "gap_bottom", "interface_energy"):
+            assert float(rp[key]) == pytest.approx(float(rs[key]), rel=1e-10, abs=1e-14), key
