@@ -136,7 +136,8 @@ def build_problem(case: Case, comm: MPI.Comm = MPI.COMM_WORLD, msh: Any = None, 
     phase_bcs: list[PhaseDirichlet] = []
     for i, wall in enumerate(walls):
         bc = case.boundary.get(wall)
-        facets = _all_wall_facets(msh, tags, wall)
+        # owned facets of the wall; locate_dofs_topological shares the dofs with other ranks
+        facets = meshing.wall_facets(msh, tags, wall)
         kind = "no-slip" if bc is None else bc.velocity
         comps = velocity_value(bc) if bc is not None else None
         if comps is not None:
@@ -178,12 +179,6 @@ def build_problem(case: Case, comm: MPI.Comm = MPI.COMM_WORLD, msh: Any = None, 
     )
     problem.increment_floor = case.subiterations.increment_floor
     return problem
-
-
-def _all_wall_facets(msh: Any, tags: Any, wall: str) -> np.ndarray:
-    """The (owned) exterior facets of a wall; locate_dofs_topological shares the
-    constrained dofs with the other ranks."""
-    return meshing.wall_facets(msh, tags, wall)
 
 
 def load_builtin_or_file(name_or_path: str, overrides: list[str] = (), preset: str | None = None) -> Case:  # type: ignore[assignment]

@@ -362,9 +362,6 @@ def validate(case: Case) -> Case:
     o = case.output
     if o.fields_every < 0 or o.checkpoint_every < 0:
         raise ConfigError("output.fields_every and output.checkpoint_every must be >= 0 (0: off)")
-    if not case.bodies and not case.initial.phi:
-        # pure fluid: φ ≡ 1
-        pass
     return case
 
 
@@ -399,8 +396,6 @@ def _toml_value(v: Any) -> str:
     if isinstance(v, str):
         return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
     if isinstance(v, list):
-        if v and all(isinstance(x, dict) for x in v):
-            return "[" + ", ".join(_toml_value(x) for x in v) + "]"
         return "[" + ", ".join(_toml_value(x) for x in v) + "]"
     if isinstance(v, dict):
         return "{ " + ", ".join(f'"{k}" = {_toml_value(x)}' for k, x in v.items()) + " }"

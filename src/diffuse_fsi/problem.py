@@ -17,7 +17,7 @@ name        space                         levels held
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Callable, Sequence
 
 import basix.ufl
@@ -85,16 +85,6 @@ class InitialData:
     phi: Callable[[Any], Any]
     v: Callable[[Any], Any] | None = None
     B: Callable[[Any], Any] | None = None
-
-
-@dataclass
-class StepRecord:
-    """What the problem reports about the last step (read by consumers)."""
-
-    t: float = 0.0
-    dt: float = 0.0
-    subiterations: int = 0
-    increments: dict[str, float] = field(default_factory=dict)
 
 
 class FSIProblem:
@@ -234,7 +224,6 @@ class FSIProblem:
         if initial is not None:
             self.set_initial(initial)
         self.dt_prev: float | None = None
-        self.record = StepRecord()
 
     # ------------------------------------------------------------------
     def _covers_boundary(self, facet_sets: list[np.ndarray]) -> bool:
