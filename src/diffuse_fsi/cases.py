@@ -11,6 +11,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+import dolfinx.fem as fem
 import numpy as np
 import ufl
 from mpi4py import MPI
@@ -141,9 +142,12 @@ def build_problem(case: Case, comm: MPI.Comm = MPI.COMM_WORLD, msh: Any = None, 
         kind = "no-slip" if bc is None else bc.velocity
         comps = velocity_value(bc) if bc is not None else None
         if comps is not None:
+            # a zero Constant on the mesh: UFL folds ``c + 0.0 * x[0]`` to the number c,
+            # and an expression without a domain cannot be compiled (a constant lid)
+            zero = fem.Constant(msh, 0.0)
 
-            def value(x: Any, t: Any, comps: tuple[str, ...] = comps) -> Any:
-                return ufl.as_vector([parse_expression(c, x, t, eps) + 0.0 * x[0] for c in comps])
+            def value(x: Any, t: Any, comps: tuple[str, ...] = comps, zero: Any = zero) -> Any:
+                return ufl.as_vector([parse_expression(c, x, t, eps) + zero for c in comps])
 
             velocity_bcs.append(VelocityDirichlet(facets, value))
         elif kind == "no-slip":
@@ -176,6 +180,7 @@ def build_problem(case: Case, comm: MPI.Comm = MPI.COMM_WORLD, msh: Any = None, 
         ),  # fmt: skip
         mass_correction=case.numerics.mass_correction and bool(case.bodies or case.initial.phi),
         timer=timer,
+        stabilisation=case.stabilisation,
     )
     problem.increment_floor = case.subiterations.increment_floor
     return problem

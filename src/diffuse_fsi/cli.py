@@ -50,6 +50,8 @@ def build_parser() -> argparse.ArgumentParser:
     conv.add_argument("case", help="a built-in manufactured case: mms-case1 or mms-case2")
     conv.add_argument("--levels", default="0,1,2,3", help="comma-separated refinement levels (default 0,1,2,3)")
     conv.add_argument("--out", default=None, help="output directory (default results/CASE)")
+    conv.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                      help="override stabilisation.* or subiterations.* (e.g. stabilisation.supg_B=1), repeatable")  # fmt: skip
     conv.add_argument("--quiet", action="store_true", help="no progress bar")
     run = sub.add_parser("run", help="run a case (a built-in name or a .toml file)")
     run.add_argument("case", nargs="?", help="built-in case name or path to a case .toml")
@@ -129,6 +131,31 @@ def _cmd_plot(args: argparse.Namespace) -> int:
     return 0
 
 
+def _mms_overrides(case: object, overrides: Sequence[str]) -> object:
+    """Apply ``stabilisation.k=v`` / ``subiterations.k=v`` to a manufactured case."""
+    import dataclasses
+
+    from diffuse_fsi.config import ConfigError, parse_override
+
+    sections = {"stabilisation": "stabilisation", "subiterations": "control"}
+    changes: dict[str, dict[str, object]] = {}
+    for text in overrides:
+        try:
+            path, value = parse_override(text)
+        except ConfigError as exc:
+            raise CLIError(str(exc)) from None
+        if len(path) != 2 or path[0] not in sections:
+            raise CLIError(f"--set {text}: only stabilisation.KEY or subiterations.KEY apply to convergence")
+        target = getattr(case, sections[path[0]])
+        if path[1] not in {f.name for f in dataclasses.fields(target)}:
+            raise CLIError(f"--set {text}: unknown key {path[1]!r} in {path[0]}")
+        changes.setdefault(path[0], {})[path[1]] = value
+    for section, kv in changes.items():
+        attr = sections[section]
+        case = dataclasses.replace(case, **{attr: dataclasses.replace(getattr(case, attr), **kv)})  # type: ignore[arg-type]
+    return case
+
+
 def _cmd_convergence(args: argparse.Namespace) -> int:
     from mpi4py import MPI
 
@@ -137,7 +164,7 @@ def _cmd_convergence(args: argparse.Namespace) -> int:
     if args.case not in MMS_CASES:
         raise CLIError(f"unknown case {args.case!r}; built-in manufactured cases: {', '.join(MMS_CASES)}")
     levels = _parse_levels(args.levels)
-    case = MMS_CASES[args.case]
+    case = _mms_overrides(MMS_CASES[args.case], args.set)
     out = Path(args.out) if args.out else Path("results") / case.name
 
     from diffuse_fsi.convergence import format_table, study, write_outputs

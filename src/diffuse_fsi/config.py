@@ -25,6 +25,7 @@ from diffuse_fsi.parameters import (
     Discretisation,
     ParameterError,
     Physics,
+    Stabilisation,
     SubIterationControl,
 )
 
@@ -156,6 +157,7 @@ class Case:
     subiterations: SubIterationControl = field(default_factory=SubIterationControl)
     discretisation: Discretisation = field(default_factory=Discretisation)
     numerics: Numerics = field(default_factory=Numerics)
+    stabilisation: Stabilisation = field(default_factory=Stabilisation)
     output: Output = field(default_factory=Output)
     solvers: Solvers = field(default_factory=Solvers)
     presets: dict[str, dict[str, Any]] = field(default_factory=dict)

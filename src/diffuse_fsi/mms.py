@@ -18,7 +18,7 @@ import ufl
 from dolfinx import mesh as dmesh
 from mpi4py import MPI
 
-from diffuse_fsi.parameters import Discretisation, Physics, SubIterationControl
+from diffuse_fsi.parameters import Discretisation, Physics, Stabilisation, SubIterationControl
 from diffuse_fsi.problem import ExactSolution, FSIProblem, VelocityDirichlet
 from diffuse_fsi.scheme import StepInfo, time_steps
 from diffuse_fsi.timing import PhaseTimer
@@ -65,6 +65,7 @@ class MMSCase:
     eps_over_h: float = 4.0  # ε = 4 Δx
     diagonal: str = "right"
     control: SubIterationControl = field(default_factory=SubIterationControl)
+    stabilisation: Stabilisation = field(default_factory=Stabilisation)
 
     def level(self, i: int) -> tuple[int, float, float]:
         """(cells a side, Δt, h) of level i."""
@@ -143,6 +144,7 @@ def build_problem(
         exact=EXACT,
         discretisation=discretisation,
         timer=timer,
+        stabilisation=case.stabilisation,
     )
     problem.set_initial_exact(0.0)
     return problem, dt

@@ -114,6 +114,35 @@ class Discretisation:
 
 
 @dataclass(frozen=True)
+class Stabilisation:
+    """Consistent stabilisation terms (SPEC §7.2; issue 5). Each vanishes on the
+    exact solution, so Example 1 keeps its order; all are off (0) by default.
+
+    ``supg_B``: streamline upwinding of the transport of B (m5), test function
+    A + τ_B (v_κ·∇)A applied to the strong residual, τ_B = c h / (2|v_κ|).
+    ``supg_ns``: streamline upwinding of the momentum equation (m1), test function
+    z + τ_M (v_κ·∇)z on the strong momentum residual, with the standard
+    τ_M = c (4/Δt² + (2|v_κ|/h)² + 9 (4ν/h²)²)^(−1/2), ν = μ(φ)/ρ(φ). No PSPG
+    (it spoils the weak divergence constraint of Taylor–Hood, SPEC §7.2).
+    ``grad_div``: C ρ(φ) h |v_κ| (∇·v, ∇·z), which penalises the divergence
+    defect of the Taylor–Hood velocity.
+    h is the cell diameter.
+    """
+
+    supg_B: float = 0.0
+    supg_ns: float = 0.0
+    grad_div: float = 0.0
+
+    def __post_init__(self) -> None:
+        _check_finite(self)
+        _check_nonneg(self, "supg_B", "supg_ns", "grad_div")
+
+    @property
+    def active(self) -> bool:
+        return self.supg_B > 0 or self.supg_ns > 0 or self.grad_div > 0
+
+
+@dataclass(frozen=True)
 class SubIterationControl:
     """The stopping rule of the sub-iteration loop (SPEC §2, §6.6).
 
@@ -137,9 +166,24 @@ class SubIterationControl:
     #: (round-off values) does not read as an O(1) relative change. In the field's
     #: units times sqrt(volume).
     increment_floor: float = 1e-8
+    #: "none" (plain fixed point) or "aitken" (dynamic relaxation of the sweep,
+    #: Irons–Tuck form of Aitken's Δ² on the scaled residual of v, φ, m and B)
+    acceleration: str = "none"
+    #: relaxation factor of the first sweep with Aitken (1: the plain sweep)
+    omega0: float = 1.0
+    #: bounds of the Aitken factor
+    omega_min: float = 0.05
+    omega_max: float = 1.5
 
     def __post_init__(self) -> None:
         _check_finite(self)
+        if self.acceleration not in ("none", "aitken"):
+            raise ParameterError(f"acceleration must be 'none' or 'aitken', got {self.acceleration!r}")
+        if not 0 < self.omega_min <= self.omega0 <= self.omega_max:
+            raise ParameterError(
+                "0 < omega_min <= omega0 <= omega_max expected, got "
+                f"{self.omega_min!r}, {self.omega0!r}, {self.omega_max!r}"
+            )
         _check_pos(self, "tol", "divergence_limit")
         _check_nonneg(self, "stall_tol", "increment_floor")
         if self.max_cuts < 0:

@@ -34,7 +34,14 @@ from diffuse_fsi.forms import (
 )
 from diffuse_fsi.linalg import LinearSolver
 from diffuse_fsi.materials import MaterialLaws
-from diffuse_fsi.parameters import Discretisation, Physics, SolverOptions, SubIterationControl
+from diffuse_fsi.forms.navier_stokes import momentum_strong_residual
+from diffuse_fsi.parameters import (
+    Discretisation,
+    Physics,
+    SolverOptions,
+    Stabilisation,
+    SubIterationControl,
+)
 from diffuse_fsi.timing import PhaseTimer
 
 #: A field given as a UFL expression of the spatial coordinate x and time t.
@@ -108,8 +115,10 @@ class FSIProblem:
         timer: PhaseTimer | None = None,
         forcing_quadrature_degree: int = 8,
         mass_correction: bool = False,
+        stabilisation: Stabilisation = Stabilisation(),
     ) -> None:
         self.mesh = mesh
+        self.stabilisation = stabilisation
         self.comm = mesh.comm
         self.physics = physics
         self.disc = discretisation
@@ -249,6 +258,10 @@ class FSIProblem:
             B_new = ufl.Identity(self.dim)
 
         exact = self._exact_fields() if self.exact is not None else None
+        # stabilisation (SPEC §7.2): cell size and the regularised lagged speed
+        stab = self.stabilisation
+        h = ufl.CellDiameter(self.mesh)
+        speed = ufl.sqrt(ufl.dot(v_k, v_k) + 1e-24)
 
         # --- Cahn–Hilliard (m3)–(m4) ---------------------------------------
         phi, m = ufl.TrialFunctions(self.W_ch)
@@ -276,9 +289,14 @@ class FSIProblem:
         if self.physics.elastic:
             Bt = ufl.TrialFunction(self.V_B)
             A = ufl.TestFunction(self.V_B)
+            tau_B, source_B = None, None
+            if stab.supg_B > 0:
+                tau_B = stab.supg_B * h / (2.0 * speed)
+                if exact is not None:
+                    source_B = self._strong_B_source(exact)
             F = elastic_tensor_residual(
                 Bt, A, B_t=(Bt - B_n) / hdt, v=v_k, phi=phi_new, materials=mat,
-                delta_stab=self.delta_stab, dx=dx,
+                delta_stab=self.delta_stab, dx=dx, supg_tau=tau_B, source=source_B,
             )  # fmt: skip
             L_step = None
             if exact is not None:
@@ -298,11 +316,26 @@ class FSIProblem:
         # --- Navier–Stokes (m1)–(m2) ---------------------------------------
         v, pr = ufl.TrialFunctions(self.W_ns)
         z, q = ufl.TestFunctions(self.W_ns)
+        tau_M, grad_div, source_v = None, None, None
+        if stab.supg_ns > 0:
+            nu = mat.mu(phi_new) / mat.rho(phi_new)
+            tau_M = stab.supg_ns * (
+                (2.0 / hdt) ** 2 + (2.0 * speed / h) ** 2 + 9.0 * (4.0 * nu / h**2) ** 2
+            ) ** -0.5
+            if exact is not None:
+                source_v = momentum_strong_residual(
+                    exact["v"], exact["p"], rho_v_t=exact["rho_v_t"], v_conv=exact["v"],
+                    phi=exact["phi"], m=exact["m"],
+                    B=exact["B"] if self.physics.elastic else ufl.Identity(self.dim),
+                    materials=mat, gamma=self.gamma, eps=self.eps, body_force=self.body_force,
+                )  # fmt: skip
+        if stab.grad_div > 0:
+            grad_div = stab.grad_div * mat.rho(phi_new) * h * speed
         F = navier_stokes_residual(
             v, pr, z, q,
             rho_v_t=(mat.rho(phi_new) * v - mat.rho(phi_n) * v_n) / hdt, v_conv=v_k,
             phi=phi_new, m=m_new, B=B_new, materials=mat, gamma=self.gamma, eps=self.eps,
-            body_force=self.body_force, dx=dx,
+            body_force=self.body_force, dx=dx, supg_tau=tau_M, grad_div=grad_div, source=source_v,
         )  # fmt: skip
         L_step = None
         if exact is not None:
@@ -379,6 +412,19 @@ class FSIProblem:
             "B_t": ufl.diff(B, tv),
             "rho_v_t": ufl.diff(mat.rho(phi) * v, tv),
         }
+
+    def _strong_B_source(self, exact: dict[str, Any]) -> Any:
+        """f_B of (m5) in strong form, for the streamline term of manufactured runs."""
+        mat = self.materials
+        I = ufl.Identity(self.dim)  # noqa: E741
+        B, v = exact["B"], exact["v"]
+        gv = ufl.grad(v)
+        upper = exact["B_t"] + ufl.dot(ufl.grad(B), v) - gv * B - B * gv.T
+        return (
+            mat.G(exact["phi"]) * upper
+            + mat.alpha(exact["phi"]) * (B - I)
+            - self.delta_stab * ufl.div(ufl.grad(B))
+        )
 
     def _build_diagnostics(self) -> None:
         dx = ufl.dx(domain=self.mesh)
@@ -508,6 +554,43 @@ class FSIProblem:
             # round-off) does not read as an O(1) relative change
             out[name] = float(diff / max(norm, self.increment_floor))
         return out
+
+    # --- Aitken relaxation (scheme.RelaxableProblem) -----------------------
+    def _relax_blocks(self) -> list[tuple[dict[str, fem.Function], np.ndarray]]:
+        """(levels, owned dof indices) of the relaxed unknowns: φ and m, B, v (not p,
+        which is not an input of the sweep)."""
+        if not hasattr(self, "_relax_cache"):
+
+            def owned(V: fem.FunctionSpace) -> int:
+                return V.dofmap.index_map.size_local * V.dofmap.index_map_bs
+
+            blocks = [(self.ch, np.arange(owned(self.W_ch)))]
+            if self.B_solver is not None:
+                blocks.append((self.B, np.arange(owned(self.V_B))))
+            n_ns = owned(self.W_ns)
+            blocks.append((self.ns, np.sort(self.map_v[self.map_v < n_ns])))
+            self._relax_cache = blocks
+        return self._relax_cache
+
+    def sweep_residual(self) -> np.ndarray:
+        """r = z̃_{κ+1} − z_κ on owned dofs, each field scaled by 1/‖z̃_{κ+1}‖ (ℓ²)."""
+        parts = []
+        for levels, idx in self._relax_blocks():
+            new = levels["new"].x.array[idx]
+            norm = np.sqrt(self.comm.allreduce(float(new @ new), op=MPI.SUM))
+            parts.append((new - levels["prev"].x.array[idx]) / max(norm, self.increment_floor))
+        return np.concatenate(parts)
+
+    def inner(self, a: np.ndarray, b: np.ndarray) -> float:
+        return float(self.comm.allreduce(float(a @ b), op=MPI.SUM))
+
+    def relax(self, omega: float) -> None:
+        """z_{κ+1} ← z_κ + ω (z̃_{κ+1} − z_κ) for φ, m, B and v (ghosts updated)."""
+        for levels, idx in self._relax_blocks():
+            new, prev = levels["new"].x.array, levels["prev"].x.array
+            new[idx] = prev[idx] + omega * (new[idx] - prev[idx])
+        for levels in (self.ch, self.B, self.ns):
+            levels["new"].x.scatter_forward()
 
     def finish_step(self) -> None:
         """Extrapolate to t^{n+1} (eqs. ex1–ex3) and shift the time levels."""

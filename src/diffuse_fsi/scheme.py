@@ -13,15 +13,21 @@ Per step (SPEC §2)::
         store_iterate()           # z_κ ← z_{κ+1}
         CH, then B, then NS       # substeps()
         increments()              # ‖z_{κ+1} − z_κ‖ / ‖z_{κ+1}‖ for v, φ, B
+        [relax(ω_κ)]              # Aitken: z_{κ+1} ← z_κ + ω_κ (z̃_{κ+1} − z_κ)
     until all < tol               # or stall at round-off / divergence / max_iter
     finish_step()                 # extrapolate to t^{n+1}, shift levels
+
+Aitken's Δ² in the Irons–Tuck form (as in partitioned FSI, Küttler & Wall 2008):
+with the sweep residual r_κ = z̃_{κ+1} − z_κ (scaled per field by the problem),
+ω_κ = −ω_{κ−1} ⟨r_{κ−1}, r_κ − r_{κ−1}⟩ / ‖r_κ − r_{κ−1}‖², clipped to
+[omega_min, omega_max]; ω_0 = omega0.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Callable, Iterator, Protocol, Sequence
+from typing import Any, Callable, Iterator, Protocol, Sequence
 
 from diffuse_fsi.parameters import SubIterationControl
 
@@ -37,6 +43,14 @@ class CoupledProblem(Protocol):
     def finish_step(self) -> None: ...
 
 
+class RelaxableProblem(CoupledProblem, Protocol):
+    """What Aitken relaxation needs in addition (``acceleration = "aitken"``)."""
+
+    def sweep_residual(self) -> Any: ...  # r = z̃_{κ+1} − z_κ, scaled, local part
+    def inner(self, a: Any, b: Any) -> float: ...  # global inner product
+    def relax(self, omega: float) -> None: ...  # z_{κ+1} ← z_κ + ω (z̃_{κ+1} − z_κ)
+
+
 #: outcomes of the sub-iteration loop
 CONVERGED = "converged"
 STALLED = "stalled"  # increments stagnate at a small level (round-off floor)
@@ -50,6 +64,7 @@ class FixedPointResult:
     iterations: int
     history: list[dict[str, float]] = field(default_factory=list)
     accept_stall: bool = True
+    omegas: list[float] = field(default_factory=list)  # Aitken factors used
 
     @property
     def accepted(self) -> bool:
@@ -106,6 +121,10 @@ def fixed_point(problem: CoupledProblem, control: SubIterationControl) -> FixedP
     problem.predict()
     history: list[dict[str, float]] = []
     worst: list[float] = []
+    omegas: list[float] = []
+    aitken = control.acceleration == "aitken"
+    r_prev = None
+    omega = control.omega0
     while True:
         problem.store_iterate()
         for _name, solve in problem.substeps():
@@ -115,7 +134,19 @@ def fixed_point(problem: CoupledProblem, control: SubIterationControl) -> FixedP
         worst.append(max(inc.values()) if inc else 0.0)
         status = _classify(worst, control)
         if status is not None:
-            return FixedPointResult(status, len(history), history, control.accept_stall)
+            return FixedPointResult(status, len(history), history, control.accept_stall, omegas)
+        if aitken:
+            relaxable: Any = problem
+            r = relaxable.sweep_residual()
+            if r_prev is not None:
+                dr = r - r_prev
+                denom = relaxable.inner(dr, dr)
+                if denom > 0.0:
+                    omega = -omega * relaxable.inner(r_prev, dr) / denom
+                omega = min(max(omega, control.omega_min), control.omega_max)
+            relaxable.relax(omega)
+            omegas.append(omega)
+            r_prev = r
 
 
 @dataclass

@@ -10,6 +10,11 @@ Find B (symmetric d×d, P1 per component) such that for all symmetric A::
 with φ = φ_{κ+1} (the fresh Cahn–Hilliard iterate), B_t given by the caller
 (in the half step (B − Bⁿ)/(Δt/2)), and (∇v)_ij = ∂v_i/∂x_j.
 
+Streamline stabilisation (optional, SPEC §7.2): the strong residual
+R(B) = G [B_t + (v·∇)B − (∇v)B − B(∇v)ᵀ] + α (B − I) − δ_stab ΔB − f_B is also
+tested with τ_B (w·∇)A, w the lagged velocity. It vanishes on the exact solution
+(pass f_B as ``source`` for manufactured solutions), so the method stays consistent.
+
 SPEC §6.1: the paper writes "+ δ_stab ΔB" on the left, which taken literally is
 anti-diffusion; the intended, diffusive, term is + δ_stab (∇B, ∇A). B has natural
 (homogeneous Neumann) boundary conditions.
@@ -34,6 +39,9 @@ def elastic_tensor_residual(
     materials: MaterialLaws,
     delta_stab: Any,
     dx: ufl.Measure = ufl.dx,
+    supg_tau: Any | None = None,
+    supg_velocity: Any | None = None,
+    source: Any | None = None,
 ) -> ufl.Form:
     """Residual of (m5) with diffusive stabilisation, linear in B.
 
@@ -46,6 +54,9 @@ def elastic_tensor_residual(
         materials: the material laws.
         delta_stab: the stabilisation coefficient δ_stab ≥ 0.
         dx: the cell measure.
+        supg_tau: τ_B of the streamline term (``None``: no stabilisation).
+        supg_velocity: the streamline direction w (default ``v``).
+        source: the strong right-hand side f_B in the streamline term.
     """
     d = len(v)
     I = ufl.Identity(d)  # noqa: E741
@@ -55,4 +66,11 @@ def elastic_tensor_residual(
     F = materials.G(phi) * ufl.inner(upper_convected, A) * dx
     F += materials.alpha(phi) * ufl.inner(B - I, A) * dx
     F += delta_stab * ufl.inner(ufl.grad(B), ufl.grad(A)) * dx
+    if supg_tau is not None:
+        w = v if supg_velocity is None else supg_velocity
+        R = materials.G(phi) * upper_convected + materials.alpha(phi) * (B - I)
+        R -= delta_stab * ufl.div(ufl.grad(B))
+        if source is not None:
+            R -= source
+        F += supg_tau * ufl.inner(R, ufl.dot(ufl.grad(A), w)) * dx
     return F

@@ -14,6 +14,14 @@ v_κ is lagged), (ρv)_t given by the caller (in the half step
 ∇·(G B) and the capillary stress −γε∇·(∇φ⊗∇φ) are integrated by parts; their
 boundary terms vanish where z = 0. The continuity equation is tested with −q so
 that the saddle-point matrix is symmetric in its pressure blocks.
+
+Optional consistent stabilisation (SPEC §7.2, issue 5):
+
+- SUPG: the strong momentum residual R_M(v, p) (:func:`momentum_strong_residual`,
+  minus the strong forcing for manufactured solutions) tested with τ_M (w·∇)z;
+- grad–div: τ_div (∇·v, ∇·z).
+
+Both vanish on the exact solution.
 """
 
 from __future__ import annotations
@@ -46,6 +54,9 @@ def navier_stokes_residual(
     eps: Any,
     body_force: Any,
     dx: ufl.Measure = ufl.dx,
+    supg_tau: Any | None = None,
+    grad_div: Any | None = None,
+    source: Any | None = None,
 ) -> ufl.Form:
     """Residual of (m1)–(m2), linear in (v, p).
 
@@ -59,6 +70,10 @@ def navier_stokes_residual(
         gamma, eps: γ and ε of the capillary stress.
         body_force: f (acceleration; the force density is ρ(φ) f).
         dx: the cell measure.
+        supg_tau: τ_M of the streamline term, tested with τ_M (v_conv·∇)z
+            (``None``: off).
+        grad_div: the grad–div coefficient (``None``: off).
+        source: the strong momentum forcing f_v in the streamline term.
     """
     rho = materials.rho(phi)
     F = ufl.inner(rho_v_t, z) * dx
@@ -76,4 +91,47 @@ def navier_stokes_residual(
     F -= gamma * eps * ufl.inner(ufl.outer(ufl.grad(phi), ufl.grad(phi)), ufl.grad(z)) * dx
     # − ρ(φ) f: body force
     F -= ufl.inner(rho * body_force, z) * dx
+    if supg_tau is not None:
+        R = momentum_strong_residual(
+            v, p, rho_v_t=rho_v_t, v_conv=v_conv, phi=phi, m=m, B=B, materials=materials,
+            gamma=gamma, eps=eps, body_force=body_force,
+        )  # fmt: skip
+        if source is not None:
+            R -= source
+        F += supg_tau * ufl.inner(R, ufl.dot(ufl.grad(z), v_conv)) * dx
+    if grad_div is not None:
+        F += grad_div * ufl.div(v) * ufl.div(z) * dx
     return F
+
+
+def momentum_strong_residual(
+    v: Any,
+    p: Any,
+    *,
+    rho_v_t: Any,
+    v_conv: Any,
+    phi: Any,
+    m: Any,
+    B: Any,
+    materials: MaterialLaws,
+    gamma: Any,
+    eps: Any,
+    body_force: Any,
+) -> Any:
+    """The strong form of (m1) matching the weak form term by term::
+
+        (ρv)_t + (v_κ·∇)(ρv) + ((ρ_F−ρ_S)/2)(M∇m·∇)v − ∇·(2μD(v)) + ∇p
+          − ∇·(G B) + γε ∇·(∇φ⊗∇φ) − ρ f
+
+    (cell-wise; second derivatives of P1 fields vanish there).
+    """
+    rho = materials.rho(phi)
+    R = rho_v_t + ufl.dot(ufl.grad(rho * v), v_conv)
+    R += materials.drho * ufl.dot(ufl.grad(v), materials.M(phi) * ufl.grad(m))
+    R -= ufl.div(2.0 * materials.mu(phi) * symgrad(v))
+    if ufl.domain.extract_domains(p):  # (a constant, e.g. a simplified zero, has no gradient)
+        R += ufl.grad(p)
+    R -= ufl.div(materials.G(phi) * B)
+    R += gamma * eps * ufl.div(ufl.outer(ufl.grad(phi), ufl.grad(phi)))
+    R -= rho * body_force
+    return R
