@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Sequence
 
 USAGE_ERROR = 2
+RUN_FAILED = 1
 
 
 class CLIError(Exception):
@@ -108,8 +109,19 @@ def _cmd_run(args: argparse.Namespace) -> int:
         raise CLIError(str(exc)) from None
 
     from diffuse_fsi.runner import run
+    from diffuse_fsi.scheme import SubIterationError
 
-    summary = run(case, out, restart=bool(args.restart), end_time=args.end_time, quiet=args.quiet)
+    try:
+        summary = run(case, out, restart=bool(args.restart), end_time=args.end_time, quiet=args.quiet)
+    except SubIterationError as exc:
+        if MPI.COMM_WORLD.rank == 0:
+            print(
+                f"diffuse-fsi: run failed: {exc}\n"
+                f"the last accepted state is checkpointed in {out} (see {out}/FAILED); "
+                f"change the case (e.g. --set time.dt=...) and continue with --restart {out}",
+                file=sys.stderr,
+            )
+        return RUN_FAILED
     if MPI.COMM_WORLD.rank == 0:
         state = "stopped" if summary.stopped else "finished"
         print(

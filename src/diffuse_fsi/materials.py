@@ -75,6 +75,7 @@ class MaterialLaws:
     mobility: Any
     mobility_kind: str = "constant"
     clip_phi: bool = True
+    viscosity_interpolation: str = "linear"
 
     def _phi(self, phi: Any) -> Any:
         return clip(phi) if self.clip_phi else phi
@@ -88,7 +89,13 @@ class MaterialLaws:
         return self._interp(phi, self.rho_F, self.rho_S)
 
     def mu(self, phi: Any) -> Any:
-        """Dynamic viscosity μ(φ) [poise]."""
+        """Dynamic viscosity μ(φ) [poise]: linear in φ (the paper), or harmonic,
+        1/μ = ((1+φ)/2)/μ_F + ((1−φ)/2)/μ_S. Both have the same sharp-interface
+        limit; at a viscosity ratio of 4e5 the linear law leaves μ > μ_F up to
+        ≈ 9ε into the fluid (SPEC §7.4), the harmonic one does not."""
+        if self.viscosity_interpolation == "harmonic":
+            p = self._phi(phi)
+            return 1.0 / (fluid_fraction(p) / self.mu_F + solid_fraction(p) / self.mu_S)
         return self._interp(phi, self.mu_F, self.mu_S)
 
     def G(self, phi: Any) -> Any:

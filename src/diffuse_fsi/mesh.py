@@ -597,7 +597,7 @@ def check_resolves(
         raise MeshError("check_resolves: the interface region `where` contains no cell midpoint")
     h_allowed = eps / cells_per_eps
     h_max = float(comm.allreduce(float(h.max()) if h.size else 0.0, op=MPI.MAX))
-    n_bad = int(comm.allreduce(int(np.count_nonzero(h > h_allowed)), op=MPI.SUM))
+    n_bad = int(comm.allreduce(int(np.count_nonzero(h > h_allowed * (1.0 + 1e-9))), op=MPI.SUM))
     if n_bad:
         region = "the interface region" if where is not None else "the mesh"
         raise MeshError(

@@ -62,9 +62,17 @@ class Physics:
     body_force: tuple[float, ...] = (0.0, 0.0)
     trace_term: bool = False
     clip_phi: bool = True
+    #: "linear" (the paper) or "harmonic" μ(φ); see MaterialLaws.mu
+    viscosity_interpolation: str = "linear"
 
     def __post_init__(self) -> None:
         _check_finite(self)
+        if self.viscosity_interpolation not in ("linear", "harmonic"):
+            raise ParameterError(
+                f"viscosity_interpolation must be 'linear' or 'harmonic', got {self.viscosity_interpolation!r}"
+            )
+        if self.viscosity_interpolation == "harmonic" and not (self.mu_F > 0 and self.mu_S > 0):
+            raise ParameterError("viscosity_interpolation = 'harmonic' needs mu_F > 0 and mu_S > 0")
         _check_pos(self, "rho_F", "rho_S", "eps")
         _check_nonneg(self, "mu_F", "mu_S", "G_F", "G_S", "alpha_F", "gamma", "mobility", "delta_stab")
         if self.mobility_kind not in ("constant", "degenerate"):
@@ -119,27 +127,45 @@ class Stabilisation:
     exact solution, so Example 1 keeps its order; all are off (0) by default.
 
     ``supg_B``: streamline upwinding of the transport of B (m5), test function
-    A + τ_B (v_κ·∇)A applied to the strong residual, τ_B = c h / (2|v_κ|).
+    A + τ_B (v_κ·∇)A applied to the strong residual, with (``supg_B_tau``)
+    "transient": τ_B = c ((2/(Δt/2))² + (2|v_κ|/h)²)^(−1/2) (default), or
+    "streamline": τ_B = c h / (2|v_κ|) (SPEC §7.2; at rest, where v_κ has no
+    direction, this O(h) weight of the time derivative makes the first steps diverge).
     ``supg_ns``: streamline upwinding of the momentum equation (m1), test function
     z + τ_M (v_κ·∇)z on the strong momentum residual, with the standard
     τ_M = c (4/Δt² + (2|v_κ|/h)² + 9 (4ν/h²)²)^(−1/2), ν = μ(φ)/ρ(φ). No PSPG
     (it spoils the weak divergence constraint of Taylor–Hood, SPEC §7.2).
     ``grad_div``: C ρ(φ) h |v_κ| (∇·v, ∇·z), which penalises the divergence
     defect of the Taylor–Hood velocity.
-    h is the cell diameter.
+    ``elastic_jacobian``: c (Δt/2) (G(φ) [∇(v − v_κ) B + B ∇(v − v_κ)ᵀ], ∇z) in
+    (m1), the linearisation of the elastic stress G B_{κ+1}(v) in v through the
+    upper-convected term of (m5). It vanishes at the fixed point (v = v_κ), so it
+    changes the sub-iterations, not the solution: the explicit elastic coupling
+    that limits their contraction (factor ≈ G (Δt/2)/μ, SPEC §7.3) becomes implicit.
+    h is the cell diameter. The terms are integrated with ``quadrature_degree``
+    (0: 2·degree_v for Navier–Stokes, degree_B + degree_v for B); their
+    coefficients are not polynomials and UFL's degree estimate makes assembly
+    about ten times dearer.
     """
 
     supg_B: float = 0.0
+    supg_B_tau: str = "transient"
     supg_ns: float = 0.0
     grad_div: float = 0.0
+    elastic_jacobian: float = 0.0
+    quadrature_degree: int = 0
 
     def __post_init__(self) -> None:
         _check_finite(self)
-        _check_nonneg(self, "supg_B", "supg_ns", "grad_div")
+        _check_nonneg(self, "supg_B", "supg_ns", "grad_div", "elastic_jacobian", "quadrature_degree")
+        if self.supg_B_tau not in ("transient", "streamline"):
+            raise ParameterError(
+                f"supg_B_tau must be 'transient' or 'streamline', got {self.supg_B_tau!r}"
+            )
 
     @property
     def active(self) -> bool:
-        return self.supg_B > 0 or self.supg_ns > 0 or self.grad_div > 0
+        return self.supg_B > 0 or self.supg_ns > 0 or self.grad_div > 0 or self.elastic_jacobian > 0
 
 
 @dataclass(frozen=True)

@@ -174,6 +174,7 @@ class FSIProblem:
             mobility=const(p.mobility),
             mobility_kind=p.mobility_kind,
             clip_phi=p.clip_phi,
+            viscosity_interpolation=p.viscosity_interpolation,
         )
         self.gamma = const(p.gamma)
         self.eps = const(p.eps)
@@ -262,6 +263,11 @@ class FSIProblem:
         stab = self.stabilisation
         h = ufl.CellDiameter(self.mesh)
         speed = ufl.sqrt(ufl.dot(v_k, v_k) + 1e-24)
+        qd = self.disc
+        q_ns = stab.quadrature_degree or 2 * qd.degree_v
+        q_B = stab.quadrature_degree or qd.degree_B + qd.degree_v
+        dx_ns = ufl.dx(domain=self.mesh, metadata={"quadrature_degree": q_ns})
+        dx_B = ufl.dx(domain=self.mesh, metadata={"quadrature_degree": q_B})
 
         # --- Cahn–Hilliard (m3)–(m4) ---------------------------------------
         phi, m = ufl.TrialFunctions(self.W_ch)
@@ -291,12 +297,15 @@ class FSIProblem:
             A = ufl.TestFunction(self.V_B)
             tau_B, source_B = None, None
             if stab.supg_B > 0:
-                tau_B = stab.supg_B * h / (2.0 * speed)
+                if stab.supg_B_tau == "streamline":
+                    tau_B = stab.supg_B * h / (2.0 * speed)
+                else:
+                    tau_B = stab.supg_B * ((2.0 / hdt) ** 2 + (2.0 * speed / h) ** 2) ** -0.5
                 if exact is not None:
                     source_B = self._strong_B_source(exact)
             F = elastic_tensor_residual(
                 Bt, A, B_t=(Bt - B_n) / hdt, v=v_k, phi=phi_new, materials=mat,
-                delta_stab=self.delta_stab, dx=dx, supg_tau=tau_B, source=source_B,
+                delta_stab=self.delta_stab, dx=dx, supg_tau=tau_B, source=source_B, dx_stab=dx_B,
             )  # fmt: skip
             L_step = None
             if exact is not None:
@@ -331,11 +340,15 @@ class FSIProblem:
                 )  # fmt: skip
         if stab.grad_div > 0:
             grad_div = stab.grad_div * mat.rho(phi_new) * h * speed
+        elastic_jacobian = None
+        if stab.elastic_jacobian > 0 and self.physics.elastic:
+            elastic_jacobian = stab.elastic_jacobian * hdt
         F = navier_stokes_residual(
             v, pr, z, q,
             rho_v_t=(mat.rho(phi_new) * v - mat.rho(phi_n) * v_n) / hdt, v_conv=v_k,
             phi=phi_new, m=m_new, B=B_new, materials=mat, gamma=self.gamma, eps=self.eps,
             body_force=self.body_force, dx=dx, supg_tau=tau_M, grad_div=grad_div, source=source_v,
+            dx_stab=dx_ns, elastic_jacobian=elastic_jacobian,
         )  # fmt: skip
         L_step = None
         if exact is not None:

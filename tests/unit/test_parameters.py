@@ -202,3 +202,41 @@ def test_solver_options_are_independent_copies():
     a.navier_stokes["ksp_type"] = "gmres"
     assert b.navier_stokes == {}
     assert a.projection["ksp_rtol"] == 1e-13 and a.projection is not b.projection
+
+
+# --- stabilisation, acceleration, viscosity law ----------------------------------
+from diffuse_fsi.parameters import Stabilisation  # noqa: E402
+
+
+@pytest.mark.parametrize("name", ["supg_B", "supg_ns", "grad_div", "elastic_jacobian", "quadrature_degree"])
+def test_stabilisation_rejects_negative(name):
+    with pytest.raises(ParameterError, match=name):
+        Stabilisation(**{name: -1})
+
+
+def test_stabilisation_rejects_unknown_tau_and_defaults_off():
+    with pytest.raises(ParameterError, match="supg_B_tau"):
+        Stabilisation(supg_B_tau="upwind")
+    assert not Stabilisation().active
+    assert Stabilisation(grad_div=0.5).active
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"acceleration": "anderson"}, "acceleration"),
+        ({"omega0": 0.0}, "omega"),
+        ({"omega_min": 0.5, "omega0": 0.4}, "omega"),
+        ({"omega_max": 0.9}, "omega"),
+    ],
+)
+def test_subiteration_acceleration_rejections(kwargs, match):
+    with pytest.raises(ParameterError, match=match):
+        SubIterationControl(**kwargs)
+
+
+def test_viscosity_interpolation_rejections():
+    with pytest.raises(ParameterError, match="viscosity_interpolation"):
+        Physics(viscosity_interpolation="geometric")
+    with pytest.raises(ParameterError, match="mu_F > 0 and mu_S > 0"):
+        Physics(viscosity_interpolation="harmonic", mu_S=0.0)

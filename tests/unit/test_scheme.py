@@ -353,3 +353,54 @@ def test_restart_offsets_and_should_stop():
 def test_non_positive_dt_is_rejected(dt):
     with pytest.raises(ValueError, match="dt must be > 0"):
         next(time_steps(FakeProblem({"v": 0.1}), dt=dt, t_end=1.0))
+
+
+# --- Aitken relaxation ---------------------------------------------------------
+class RelaxableFake(FakeProblem):
+    """The fake with the RelaxableProblem methods (residual on the scalars)."""
+
+    def sweep_residual(self):
+        import numpy as np
+
+        return np.array([self.new[k] - self.prev[k] for k in self.names])
+
+    def inner(self, a, b) -> float:
+        return float(a @ b)
+
+    def relax(self, omega: float) -> None:
+        for k in self.names:
+            self.new[k] = self.prev[k] + omega * (self.new[k] - self.prev[k])
+
+
+@pytest.mark.parametrize("rate", [0.9, -0.95, 0.99])
+def test_aitken_accelerates_a_slow_contraction(rate):
+    """For an affine map of one rate q, Aitken's factor becomes 1/(1 − q) after one
+    relaxed sweep, the exact fixed point: convergence in ≤ 4 sweeps where the
+    plain loop needs ~log(tol)/log|q| (measured: q = 0.9 → 4 vs 191 sweeps)."""
+    plain_control = SubIterationControl(tol=1e-10, max_iter=2000, stall_tol=0.0)
+    aitken_control = SubIterationControl(tol=1e-10, max_iter=2000, stall_tol=0.0, acceleration="aitken",
+                                         omega_max=200.0)  # fmt: skip
+    rates = {"v": rate, "phi": rate, "B": rate}
+    plain = RelaxableFake(rates, offset=0.5)
+    plain.prepare_step(0.0, 0.1)
+    r_plain = fixed_point(plain, plain_control)
+    fast = RelaxableFake(rates, offset=0.5)
+    fast.prepare_step(0.0, 0.1)
+    r_fast = fixed_point(fast, aitken_control)
+    assert r_plain.status == CONVERGED and r_fast.status == CONVERGED
+    assert r_fast.iterations <= 4
+    assert r_plain.iterations >= 100
+    # the factor converges to 1/(1 − q)
+    assert r_fast.omegas[-1] == pytest.approx(1.0 / (1.0 - rate), rel=1e-6)
+    assert fast.new["v"] == pytest.approx(1.1, abs=1e-9)  # x* = x^n + Δt
+
+
+def test_aitken_factor_is_clipped():
+    """With a factor bound below 1/(1 − q), the factor sits on the bound."""
+    control = SubIterationControl(tol=1e-10, max_iter=500, stall_tol=0.0, acceleration="aitken", omega_max=1.5)
+    fake = RelaxableFake({"v": 0.9, "phi": 0.9}, offset=0.5)
+    fake.prepare_step(0.0, 0.1)
+    result = fixed_point(fake, control)
+    assert result.status == CONVERGED
+    assert max(result.omegas) == pytest.approx(1.5)
+    assert min(result.omegas) >= control.omega_min

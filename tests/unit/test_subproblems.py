@@ -30,7 +30,7 @@ import pytest
 import ufl
 from dolfinx import mesh as dmesh
 
-from diffuse_fsi.parameters import Physics
+from diffuse_fsi.parameters import Physics, Stabilisation
 from diffuse_fsi.problem import FSIProblem, InitialData, VelocityDirichlet
 from diffuse_fsi.scheme import CONVERGED, SubIterationError, time_steps
 
@@ -381,18 +381,24 @@ def sheared_suction_p(x, t):
                      + ACCEL[1] * (x[1] - 0.5))  # fmt: skip
 
 
+STAB_NS = Stabilisation(supg_ns=1.0, grad_div=0.5)
+
+
+@pytest.mark.parametrize("stab", [Stabilisation(), STAB_NS], ids=["galerkin", "supg+grad-div"])
 @pytest.mark.parametrize("flow, pressure", [(poiseuille, poiseuille_p), (sheared_suction, sheared_suction_p)])
-def test_navier_stokes_reproduces_polynomial_flow(flow, pressure):
+def test_navier_stokes_reproduces_polynomial_flow(flow, pressure, stab):
     """φ ≡ 1, G = 0 (no B sub-problem), v prescribed on all of ∂Ω from the exact
     flow and v^0 exact: v^n and the half-step pressure p^{n+1/2} must be exact to
     round-off in every step (pressure in L²₀, channel [0, 2] × [0, 1]). Measured:
-    v errors <= 1.2e-13, pressure errors <= 1.9e-13."""
+    v errors <= 1.2e-13, pressure errors <= 1.9e-13. The same with momentum SUPG
+    and grad–div on: both vanish on the exact solution (consistency)."""
     msh = dmesh.create_rectangle(COMM, [np.array([0.0, 0.0]), np.array([2.0, 1.0])], [8, 4])
     x = ufl.SpatialCoordinate(msh)
     zero = constant(msh, 0.0)
     problem = FSIProblem(
         msh, PHYS_NS, velocity_bcs=[VelocityDirichlet(boundary_facets(msh), flow)],
         initial=InitialData(phi=lambda x: constant(msh, 1.0), v=lambda x: flow(x, zero)),
+        stabilisation=stab,
     )  # fmt: skip
     assert problem.B_solver is None and problem.pressure_nullspace
     dt = 0.1
@@ -413,6 +419,47 @@ def test_navier_stokes_reproduces_polynomial_flow(flow, pressure):
     assert max(e[2] for e in errors) < 1e-10
     # the predictor is exact for flows linear in t: one sweep (two in step 1, n = 0)
     assert max(e[3] for e in errors) <= 2
+
+
+def divergence_free_B(x, t):
+    """B(x, t) = B₀(x − U t), B₀ = [[1 + 0.3 y, 0], [0, 1.2 + 0.4 x]]: symmetric,
+    ∇·B = 0 (no elastic force), linear in x and t."""
+    y0 = x[1] - TRANSLATION[1] * t
+    x0 = x[0] - TRANSLATION[0] * t
+    return ufl.as_matrix([[1.0 + 0.3 * y0, 0.0 * x0], [0.0 * x0, 1.2 + 0.4 * x0]])
+
+
+@pytest.mark.parametrize(
+    "stab",
+    [Stabilisation(), Stabilisation(supg_B=1.0), Stabilisation(supg_B=1.0, supg_B_tau="streamline"),
+     Stabilisation(supg_B=1.0, supg_ns=1.0, grad_div=0.5, elastic_jacobian=1.0)],
+    ids=["galerkin", "supg-transient", "supg-streamline", "all"],
+)  # fmt: skip
+def test_stabilised_B_transport_is_exact_on_a_representable_solution(stab):
+    """A solid (φ ≡ −1, α = 0) in uniform translation v ≡ U carrying a divergence-free
+    B linear in x and t: B = B₀(x − U t) solves (m5) and lies in P1 × (midpoint in
+    time), so every consistent method reproduces it to round-off; an inconsistent
+    streamline term would not: dropping B_t from its residual gives B errors of
+    6.6e-3 (transient τ) and 2.5e-2 (streamline τ). Measured: B error <= 1.9e-13,
+    v error <= 8e-14."""
+    msh = dmesh.create_unit_square(COMM, 6, 6)
+    physics = Physics(rho_F=1.0, rho_S=2.0, mu_F=1.0, mu_S=0.5, G_F=0.0, G_S=3.0, alpha_F=1.0,
+                      gamma=0.0, eps=0.1, mobility=0.0)  # fmt: skip
+    U_vec = constant(msh, TRANSLATION)
+    zero = constant(msh, 0.0)
+    problem = FSIProblem(
+        msh, physics, velocity_bcs=[VelocityDirichlet(boundary_facets(msh), lambda x, t: U_vec)],
+        initial=InitialData(phi=lambda x: constant(msh, -1.0), v=lambda x: U_vec,
+                            B=lambda x: divergence_free_B(x, zero)),
+        stabilisation=stab,
+    )  # fmt: skip
+    x = ufl.SpatialCoordinate(msh)
+    errors = []
+    for info in time_steps(problem, dt=0.05, t_end=0.2):
+        B_ex = divergence_free_B(x, constant(msh, info.t))
+        errors.append((l2(problem.level("B") - B_ex) / l2(B_ex), l2(problem.level("v") - U_vec)))
+    assert max(e[0] for e in errors) < 1e-11
+    assert max(e[1] for e in errors) < 1e-11
 
 
 # --- (d) momentum consistency of the ρ-weighted extrapolation -----------------

@@ -64,3 +64,39 @@ def test_mpi_matches_serial(serial_results, mpi_runner):
             for key in KEYS:
                 assert r_par[key] == pytest.approx(getattr(r_ser, key), rel=1e-8), (name, r_par["level"], key)
             assert r_par["subiterations_mean"] == pytest.approx(r_ser.subiterations_mean, abs=0.5)
+
+
+# --- the same study with every stabilisation on (issue 5: consistency) ------------
+from dataclasses import replace  # noqa: E402
+
+from diffuse_fsi.parameters import Stabilisation, SubIterationControl  # noqa: E402
+
+# the streamline τ_B (h/(2|v|)) is the large one here: the transient τ_B, τ_M and
+# grad–div are O(Δt), O(h²/ν) and O(h|v|/μ) small in this viscous regime
+STABILISED = Stabilisation(supg_B=1.0, supg_B_tau="streamline", supg_ns=1.0, grad_div=0.5, elastic_jacobian=1.0)
+
+
+@pytest.fixture(scope="module")
+def stabilised_results():
+    out = {}
+    for name, case in MMS_CASES.items():
+        case = replace(case, stabilisation=STABILISED, control=SubIterationControl(acceleration="aitken"))
+        out[name] = [run_level(case, lv, MPI.COMM_SELF) for lv in LEVELS]
+    return out
+
+
+@pytest.mark.parametrize("name", sorted(MMS_CASES))
+def test_stabilised_scheme_keeps_second_order(serial_results, stabilised_results, name):
+    """SUPG of B and of the momentum equation, grad–div and the elastic Jacobian
+    vanish on the exact solution: the rates stay second order (measured 1.99–2.02
+    on levels 1–2) and the level-2 errors stay within 5 % of the plain scheme's
+    (measured: within 3.6e-4 relative; this flow is viscous-dominated, so every
+    term is small); Aitken relaxation converges every step."""
+    for key in KEYS:
+        rates = observed_rates(stabilised_results[name], key)
+        assert 1.7 <= rates[-1] <= 2.3, f"{name} {key}: rates {rates}"
+        plain = getattr(serial_results[name][2], key)
+        stab = getattr(stabilised_results[name][2], key)
+        assert abs(stab - plain) <= 0.05 * plain, f"{name} {key}: {stab} vs {plain}"
+    for r in stabilised_results[name]:
+        assert r.statuses == {"converged": r.steps}, r.statuses

@@ -42,6 +42,7 @@ def elastic_tensor_residual(
     supg_tau: Any | None = None,
     supg_velocity: Any | None = None,
     source: Any | None = None,
+    dx_stab: ufl.Measure | None = None,
 ) -> ufl.Form:
     """Residual of (m5) with diffusive stabilisation, linear in B.
 
@@ -57,6 +58,7 @@ def elastic_tensor_residual(
         supg_tau: τ_B of the streamline term (``None``: no stabilisation).
         supg_velocity: the streamline direction w (default ``v``).
         source: the strong right-hand side f_B in the streamline term.
+        dx_stab: the measure of the streamline term (default ``dx``).
     """
     d = len(v)
     I = ufl.Identity(d)  # noqa: E741
@@ -72,5 +74,5 @@ def elastic_tensor_residual(
         R -= delta_stab * ufl.div(ufl.grad(B))
         if source is not None:
             R -= source
-        F += supg_tau * ufl.inner(R, ufl.dot(ufl.grad(A), w)) * dx
+        F += supg_tau * ufl.inner(R, ufl.dot(ufl.grad(A), w)) * (dx if dx_stab is None else dx_stab)
     return F
