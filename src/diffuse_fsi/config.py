@@ -66,14 +66,18 @@ class RefineBox:
 
 @dataclass(frozen=True)
 class MeshRefinement:
-    """Static refinement: a band of ``band_width`` around the initial interface
-    refined to cell size ``band_h`` (0: off), and boxes refined to their ``h``."""
+    """Refinement: a band of ``band_width`` around the interface refined to cell
+    size ``band_h`` (0: off), and boxes refined to their ``h``. With
+    ``remesh_every = K > 0`` the band follows the interface: every K steps the
+    mesh is rebuilt from the base mesh around the current φ = 0
+    (:mod:`diffuse_fsi.remesh`); otherwise the band is the initial interface's."""
 
     band_h: float = 0.0
     band_width: float = 0.0
     boxes: tuple[RefineBox, ...] = ()
     max_rounds: int = 8
     cells_per_eps: float = 1.0  # the interface region must have h <= eps / cells_per_eps
+    remesh_every: int = 0
 
 
 @dataclass(frozen=True)
@@ -358,6 +362,10 @@ def validate(case: Case) -> Case:
         raise ConfigError("mesh.band_h and mesh.band_width must be >= 0")
     if m.band_h > 0 and m.band_width <= 0:
         raise ConfigError("mesh.band_width must be > 0 when mesh.band_h is set")
+    if m.remesh_every < 0:
+        raise ConfigError(f"mesh.remesh_every must be >= 0 (0: off), got {m.remesh_every!r}")
+    if m.remesh_every > 0 and not (m.band_h > 0 and (case.bodies or case.initial.phi)):
+        raise ConfigError("mesh.remesh_every needs mesh.band_h > 0, mesh.band_width > 0 and an interface (bodies or initial.phi)")
     for i, box in enumerate(m.boxes):
         if len(box.lower) != d or len(box.upper) != d or not box.h > 0:
             raise ConfigError(f"mesh.boxes[{i}]: lower/upper with {d} coordinates and h > 0 expected")

@@ -46,11 +46,15 @@ def evaluate(u: Any, points: np.ndarray, *, padding: float = 1e-10) -> np.ndarra
     local = np.zeros((pts.shape[0], value_size), dtype=u.x.array.dtype)
     if found.any():
         local[found] = u.eval(pts[found], cells[found]).reshape(int(found.sum()), value_size)
-    # the lowest rank that found a point owns it
-    owner = np.where(found, comm.rank, comm.size).astype(np.int32)
-    owner = comm.allreduce(owner, op=MPI.MIN)
-    if np.any(owner == comm.size):
+    # the lowest rank that found a point owns it (buffer collectives: the
+    # object-based comm.allreduce cannot take MPI.MIN of arrays)
+    candidate = np.where(found, comm.rank, comm.size).astype(np.int32)
+    owner = np.empty_like(candidate)
+    comm.Allreduce(candidate, owner, op=MPI.MIN)
+    mine = np.ascontiguousarray(np.where((owner == comm.rank)[:, None], local, 0.0))
+    values = np.empty_like(mine)
+    comm.Allreduce(mine, values, op=MPI.SUM)
+    if np.any(owner == comm.size):  # the same on every rank: all raise
         missing = pts[owner == comm.size][:, : msh.geometry.dim]
         raise ValueError(f"points outside the mesh: {missing.tolist()}")
-    mine = np.where((owner == comm.rank)[:, None], local, 0.0)
-    return comm.allreduce(mine, op=MPI.SUM)
+    return values

@@ -441,8 +441,7 @@ class FSIProblem:
 
     def _build_diagnostics(self) -> None:
         dx = ufl.dx(domain=self.mesh)
-        phi_n, _ = ufl.split(self.ch["n"])
-        self._mass_form = fem.form(phi_n * dx)
+        self._mass_forms = {key: fem.form(ufl.split(self.ch[key])[0] * dx) for key in ("n", "nm1")}
         self._weight = fem.Function(self.V_phi)
         self._weight_form = fem.form(self._weight * dx)
 
@@ -630,7 +629,7 @@ class FSIProblem:
             self.correct_mass()
         self.dt_prev = self._dt
 
-    def correct_mass(self) -> float:
+    def correct_mass(self, key: str = "n") -> float:
         """Restore ∫φⁿ to its initial value (SPEC §6.7): φⁿ += c·w with the
         interface-localised weight w = (1 − φⁿ²)₊ (interpolated nodally, zero in the
         pure phases and on φ = ±1 Dirichlet walls) and c = (∫φ⁰ − ∫φⁿ) / ∫w.
@@ -639,20 +638,20 @@ class FSIProblem:
         with self.timer("mass_correction", "other"):
             if self.mass_target is None:
                 raise RuntimeError("mass_target unset: call set_initial first")
-            phi = self.ch["n"].x.array[self.map_phi]
+            phi = self.ch[key].x.array[self.map_phi]
             w = np.clip(1.0 - phi * phi, 0.0, None)
             self._weight.x.array[:] = w
             integral = self.comm.allreduce(fem.assemble_scalar(self._weight_form), op=MPI.SUM)
             if integral <= 0.0:
                 return 0.0
-            c = (self.mass_target - self.mass()) / integral
-            self.ch["n"].x.array[self.map_phi] += c * w
+            c = (self.mass_target - self.mass(key)) / integral
+            self.ch[key].x.array[self.map_phi] += c * w
             return c
 
     # --- views -------------------------------------------------------------
-    def mass(self) -> float:
-        """∫ φ^n dx."""
-        return float(self.comm.allreduce(fem.assemble_scalar(self._mass_form), op=MPI.SUM))
+    def mass(self, key: str = "n") -> float:
+        """∫ φ dx at level ``key`` ("n" or "nm1")."""
+        return float(self.comm.allreduce(fem.assemble_scalar(self._mass_forms[key]), op=MPI.SUM))
 
     def level(self, name: str, key: str = "n") -> Any:
         """A UFL view of field ``name`` ('v', 'p', 'phi', 'm', 'B') at level ``key``."""

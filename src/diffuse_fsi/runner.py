@@ -91,10 +91,21 @@ class Checkpoint:
             for key in ("n", "nm1"):
                 arrays[f"{group}_{key}"] = levels[key].x.array
         meta = {"step": step, "t": t, "dt_prev": problem.dt_prev, "mass_target": problem.mass_target}
+        points = getattr(problem, "mesh_points", None)
+        if points is not None and self.comm.rank == 0:
+            # the interface points the current mesh was built from (diffuse_fsi.remesh)
+            tmp_p = self.dir / "mesh_points.tmp.npy"
+            np.save(tmp_p, points)
+            tmp_p.replace(self.dir / "mesh_points.npy")
         tmp = self._file().with_suffix(".tmp.npz")
         np.savez(tmp, meta=json.dumps(meta), **arrays)
         tmp.replace(self._file())
         self.comm.Barrier()
+
+    def load_points(self) -> np.ndarray | None:
+        """The interface points of the checkpointed mesh (None: the case's own mesh)."""
+        path = self.dir / "mesh_points.npy"
+        return np.load(path) if path.exists() else None
 
     def exists(self) -> bool:
         return bool(self.comm.allreduce(self._file().exists(), op=MPI.LAND))
@@ -211,9 +222,17 @@ def run(
     comm.Barrier()
     timer = PhaseTimer()
     t_wall = time.perf_counter()
-    problem = build_problem(case, comm, timer=timer)
-    diagnostics = Diagnostics(problem)
     ckpt = Checkpoint(out / "checkpoint", comm)
+    remesh_every = case.mesh.remesh_every
+    points = ckpt.load_points() if (restart and remesh_every) else None
+    if points is not None:
+        from diffuse_fsi import remesh
+
+        problem = build_problem(case, comm, msh=remesh.adapted_mesh(case, points, comm), timer=timer)
+    else:
+        problem = build_problem(case, comm, timer=timer)
+    problem.mesh_points = points
+    diagnostics = Diagnostics(problem)
     step0, t0 = 0, 0.0
     csv_path = out / "timeseries.csv"
     if restart:
@@ -221,7 +240,14 @@ def run(
         if root and csv_path.exists():
             _truncate_csv(csv_path, step0)
     t_end = case.time.end if end_time is None else end_time
-    writer = FieldWriter(problem, out / "fields", suffix="" if step0 == 0 else f"_from{step0:07d}") if case.output.fields else None
+
+    def field_writer(step: int) -> FieldWriter | None:
+        if not case.output.fields:
+            return None
+        suffix = "" if step == 0 else (f"_mesh{step:07d}" if remesh_every else f"_from{step0:07d}")
+        return FieldWriter(problem, out / "fields", suffix=suffix)
+
+    writer = field_writer(step0)
     snapshots = sorted(case.output.snapshots)
     snap_done = {s for s in snapshots if s < t0 - 1e-12}
     stopper = _Stopper(out, comm)
@@ -230,6 +256,7 @@ def run(
     bar = None
     iters: list[int] = []
     mass0 = problem.mass_target
+    remesh_log: list[dict[str, float]] = []
     if step0 == 0:
         if writer is not None:
             writer.write(0.0)
@@ -243,35 +270,61 @@ def run(
     step, t = step0, t0
     stopped = False
     try:
-        for info in time_steps(problem, dt=case.time.dt, t_end=t_end, t0=t0, step0=step0,
-                               control=case.subiterations, should_stop=stopper):  # fmt: skip
-            step, t = info.step, info.t
-            iters.append(info.subiterations)
-            row = {"step": info.step, "t": info.t, "dt": info.dt, "subiterations": info.subiterations,
-                   "status": info.status, "cuts": info.cuts}  # fmt: skip
-            row.update(diagnostics(info.dt))
-            row["mass_drift_rel"] = (row["mass"] - mass0) / abs(mass0) if mass0 else row["mass"] - mass0
-            if root:
-                if csv_writer is None:
-                    new = not csv_path.exists() or step0 == 0
-                    csv_file = open(csv_path, "w" if new else "a", newline="")
-                    csv_writer = csv.DictWriter(csv_file, fieldnames=list(row))
-                    if new:
-                        csv_writer.writeheader()
-                csv_writer.writerow(row)
-                csv_file.flush()  # type: ignore[union-attr]
-            if writer is not None and case.output.fields_every and step % case.output.fields_every == 0:
-                writer.write(t)
-            for s in snapshots:
-                if s not in snap_done and t >= s - 0.5 * info.dt:
-                    write_snapshot(problem, out / "snapshots", t, step)
-                    snap_done.add(s)
+        while True:
+            remesh_now = False
+            for info in time_steps(problem, dt=case.time.dt, t_end=t_end, t0=t, step0=step,
+                                   control=case.subiterations, should_stop=stopper):  # fmt: skip
+                step, t = info.step, info.t
+                iters.append(info.subiterations)
+                row = {"step": info.step, "t": info.t, "dt": info.dt, "subiterations": info.subiterations,
+                       "status": info.status, "cuts": info.cuts}  # fmt: skip
+                row.update(diagnostics(info.dt))
+                row["mass_drift_rel"] = (row["mass"] - mass0) / abs(mass0) if mass0 else row["mass"] - mass0
+                row["cells"] = problem.mesh.topology.index_map(problem.mesh.topology.dim).size_global
+                if root:
+                    if csv_writer is None:
+                        new = not csv_path.exists() or step0 == 0
+                        csv_file = open(csv_path, "w" if new else "a", newline="")
+                        csv_writer = csv.DictWriter(csv_file, fieldnames=list(row))
+                        if new:
+                            csv_writer.writeheader()
+                    csv_writer.writerow(row)
+                    csv_file.flush()  # type: ignore[union-attr]
+                if writer is not None and case.output.fields_every and step % case.output.fields_every == 0:
+                    writer.write(t)
+                for s in snapshots:
+                    if s not in snap_done and t >= s - 0.5 * info.dt:
+                        write_snapshot(problem, out / "snapshots", t, step)
+                        snap_done.add(s)
+                remesh_now = bool(remesh_every) and step % remesh_every == 0 and t < t_end - 1e-9 * case.time.dt
+                if remesh_now:
+                    # the checkpoint of this step is written on the new mesh, after the transfer
+                    break
+                if case.output.checkpoint_every and step % case.output.checkpoint_every == 0:
+                    ckpt.save(problem, step, t)
+                if bar is not None:
+                    bar.set_postfix(t=f"{t:.4g}", subit=info.subiterations, gap=f"{row.get('gap_bottom', float('nan')):.3g}")
+                    bar.update(1)
+            if not remesh_now or stopper():
+                if remesh_now and bar is not None:
+                    bar.update(1)
+                if remesh_now:
+                    ckpt.save(problem, step, t)
+                    stopped = True
+                break
+            problem, entry = _remesh(case, problem, comm, timer)
+            entry.update(step=step, t=t)
+            remesh_log.append(entry)
+            diagnostics = Diagnostics(problem)
+            if writer is not None:
+                writer.close()
+                writer = field_writer(step)
             if case.output.checkpoint_every and step % case.output.checkpoint_every == 0:
                 ckpt.save(problem, step, t)
             if bar is not None:
-                bar.set_postfix(t=f"{t:.4g}", subit=info.subiterations, gap=f"{row.get('gap_bottom', float('nan')):.3g}")
+                bar.set_postfix(t=f"{t:.4g}", cells=entry["cells"])
                 bar.update(1)
-        stopped = stopper.flag or t < t_end - 1e-9 * case.time.dt
+        stopped = stopped or stopper.flag or t < t_end - 1e-9 * case.time.dt
     except SubIterationError as exc:
         ckpt.save(problem, step, t)  # the last accepted state
         if root:
@@ -285,6 +338,14 @@ def run(
             csv_file.close()
         if writer is not None:
             writer.close()
+        if root and remesh_log:
+            log = out / "remesh.csv"
+            new = not log.exists() or step0 == 0
+            with open(log, "w" if new else "a", newline="") as fh:
+                w = csv.DictWriter(fh, fieldnames=list(remesh_log[0]))
+                if new:
+                    w.writeheader()
+                w.writerows(remesh_log)
     ckpt.save(problem, step, t)
     if root:
         (out / "timings.json").write_text(json.dumps(timer.as_dict(), indent=2))
@@ -301,6 +362,34 @@ def run(
         subiterations_mean=float(np.mean(iters)) if iters else 0.0,
         mass_drift_rel=(mass - mass0) / abs(mass0) if mass0 else mass - mass0,
     )
+
+
+def _remesh(case: Case, problem: Any, comm: MPI.Comm, timer: PhaseTimer) -> tuple[Any, dict[str, float]]:
+    """A new problem on a mesh refined around the current interface, with every
+    time level carried over (diffuse_fsi.remesh)."""
+    from diffuse_fsi import remesh
+    from diffuse_fsi.cases import build_problem
+
+    t0 = time.perf_counter()
+    points = remesh.interface_points(problem)
+    msh = remesh.adapted_mesh(case, points, comm)
+    t1 = time.perf_counter()
+    new = build_problem(case, comm, msh=msh, timer=timer)
+    t2 = time.perf_counter()
+    defects = remesh.transfer(problem, new)
+    new.mesh_points = points
+    t3 = time.perf_counter()
+    tdim = msh.topology.dim
+    return new, {
+        "cells": msh.topology.index_map(tdim).size_global,
+        "cells_before": problem.mesh.topology.index_map(tdim).size_global,
+        "interface_points": len(points),
+        "mesh_s": t1 - t0,
+        "build_s": t2 - t1,
+        "transfer_s": t3 - t2,
+        "mass_defect_n": defects.get("n", 0.0),
+        "mass_defect_nm1": defects.get("nm1", 0.0),
+    }
 
 
 def _truncate_csv(path: Path, step: int) -> None:
