@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Quick start on a fresh clone: set up .venv (if absent) and run the main job or the tests.
-#   ./quickstart.sh run     # the main job: Example 1 convergence study (both cases) -> results/
-#   ./quickstart.sh test    # the default test suite (includes the mpiexec -n 2 tests)
+#   ./quickstart.sh run          # the main job: falling-ball Case 1, quick preset, with figures -> results/
+#   ./quickstart.sh convergence  # Example 1 convergence studies (both cases) -> results/
+#   ./quickstart.sh test         # the default test suite (includes the mpiexec -n 2 tests)
 set -euo pipefail
 cd "$(dirname "$0")"
 
@@ -40,6 +41,9 @@ shift || true
 setup
 case "$cmd" in
     run)
+        exec .venv/bin/diffuse-fsi run falling-ball-case1 --preset quick --out results/falling-ball-case1-quick "$@"
+        ;;
+    convergence)
         for c in mms-case1 mms-case2; do
             .venv/bin/diffuse-fsi convergence "$c" --levels 0,1,2,3 --out "results/$c" "$@"
         done
@@ -48,7 +52,7 @@ case "$cmd" in
         exec .venv/bin/python -m pytest "$@"
         ;;
     *)
-        echo "usage: ./quickstart.sh run|test [args...]" >&2
+        echo "usage: ./quickstart.sh run|convergence|test [args...]" >&2
         exit 2
         ;;
 esac

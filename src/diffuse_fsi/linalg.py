@@ -47,6 +47,7 @@ class LinearSolver:
         L_step: Any | None = None,
         petsc_options: dict[str, Any] | None = None,
         nullspace_dofs: np.ndarray | None = None,
+        fields: Sequence[tuple[str, np.ndarray]] = (),
         timer: PhaseTimer | None = None,
         jit_options: dict[str, Any] | None = None,
     ) -> None:
@@ -75,6 +76,10 @@ class LinearSolver:
         self.P = None
         self._pin: list[int] = []
         options = dict(DIRECT)
+        # direct: MUMPS LU (the default); otherwise the Krylov method and
+        # preconditioner of the options, e.g. fieldsplit/Schur with GAMG (the split
+        # index sets come from ``fields``), with the null space projected out
+        self.direct = {**DIRECT, **(petsc_options or {})}.get("pc_type") == "lu"
         if nullspace_dofs is not None:
             ns = self.b.duplicate()
             ns.set(0.0)
@@ -84,6 +89,7 @@ class LinearSolver:
             ns.normalize()
             self.nullspace = PETSc.NullSpace().create(vectors=[ns], comm=comm)
             self.A.setNullSpace(self.nullspace)
+        if nullspace_dofs is not None and self.direct:
             first = comm.allgather(int(owned[0]) + self.A.getOwnershipRange()[0] if owned.size else -1)
             pin_rank = next(r for r, g in enumerate(first) if g >= 0)
             self._pin = [first[pin_rank]] if comm.rank == pin_rank else []
@@ -92,8 +98,11 @@ class LinearSolver:
             # same-pattern copy (inserting into an assembled-empty matrix instead
             # costs a reallocation per row: 500 s at 1e5 unknowns)
             self.A.setOption(PETSc.Mat.Option.NEW_NONZERO_ALLOCATION_ERR, False)
+        if nullspace_dofs is not None:
             options.update({"ksp_type": "gmres", "ksp_rtol": 1e-13, "ksp_atol": 1e-50, "ksp_max_it": 50})
         options.update(petsc_options or {})
+        if not self.direct and "pc_factor_mat_solver_type" not in (petsc_options or {}):
+            del options["pc_factor_mat_solver_type"]
         self.prefix = f"dfsi_{name}_{id(self)}_"
         opts = PETSc.Options()
         for key, value in options.items():
@@ -101,13 +110,25 @@ class LinearSolver:
         self.ksp = PETSc.KSP().create(comm)
         self.ksp.setOptionsPrefix(self.prefix)
         self.ksp.setOperators(self.A, self.P if self.P is not None else self.A)
+        if options.get("pc_type") == "fieldsplit" and fields:
+            start = self.A.getOwnershipRange()[0]
+            n_owned = self.b.getLocalSize()
+            pc = self.ksp.getPC()
+            pc.setType("fieldsplit")
+            pc.setFieldSplitIS(*[
+                (fname, PETSc.IS().createGeneral(np.sort(idx[idx < n_owned]).astype(PETSc.IntType) + start, comm=comm))
+                for fname, idx in fields
+            ])  # fmt: skip
         self.ksp.setFromOptions()
         self.A.setOptionsPrefix(self.prefix)
         self.A.setFromOptions()
         self.b.setOptionsPrefix(self.prefix)
         self.b.setFromOptions()
-        for key in options:
-            del opts[self.prefix + key]
+        if options.get("pc_type") != "fieldsplit":
+            # (fieldsplit keeps its options: the sub-solvers read theirs at the
+            # first set-up, after the first assembly)
+            for key in options:
+                del opts[self.prefix + key]
         self.iterations = 0
 
     def update_step_terms(self) -> None:
@@ -127,7 +148,7 @@ class LinearSolver:
             for g in self._pin:
                 self.A.setValue(g, g, 0.0, addv=PETSc.InsertMode.INSERT_VALUES)
             self.A.assemble()
-            if self.nullspace is not None:
+            if self.nullspace is not None and self.direct:
                 if self.P is None:
                     self.P = self.A.duplicate(copy=True)
                     self.ksp.setOperators(self.A, self.P)

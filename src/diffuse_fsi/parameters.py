@@ -200,6 +200,11 @@ class SubIterationControl:
     #: bounds of the Aitken factor
     omega_min: float = 0.05
     omega_max: float = 1.5
+    #: step controller after a cut: 0 returns to the nominal Δt at the next step;
+    #: K > 0 keeps the cut Δt and doubles it after K consecutive steps that
+    #: converge in at most ``grow_iterations`` sweeps (never beyond the nominal Δt)
+    grow_after: int = 0
+    grow_iterations: int = 8
 
     def __post_init__(self) -> None:
         _check_finite(self)
@@ -216,6 +221,10 @@ class SubIterationControl:
             raise ParameterError(f"max_cuts must be >= 0, got {self.max_cuts!r}")
         if self.max_iter < 1:
             raise ParameterError(f"max_iter must be >= 1, got {self.max_iter!r}")
+        if self.grow_after < 0 or self.grow_iterations < 1:
+            raise ParameterError(
+                f"grow_after must be >= 0 and grow_iterations >= 1, got {self.grow_after!r}, {self.grow_iterations!r}"
+            )
         if self.stall_window < 2:
             raise ParameterError(f"stall_window must be >= 2, got {self.stall_window!r}")
 

@@ -288,7 +288,8 @@ class FSIProblem:
             )  # fmt: skip
         self.ch_solver = LinearSolver(
             "cahn_hilliard", ufl.lhs(F), ufl.rhs(F), self.ch["new"], self.bcs_ch,
-            L_step=L_step, petsc_options=self._opts("cahn_hilliard"), timer=self.timer,
+            L_step=L_step, petsc_options=self._opts("cahn_hilliard"),
+            fields=[("phi", self.map_phi), ("m", self.map_m)], timer=self.timer,
         )  # fmt: skip
 
         # --- transport of B (m5) -------------------------------------------
@@ -362,7 +363,8 @@ class FSIProblem:
         self.ns_solver = LinearSolver(
             "navier_stokes", ufl.lhs(F), ufl.rhs(F), self.ns["new"], self.bcs_ns,
             L_step=L_step, petsc_options=self._opts("navier_stokes"),
-            nullspace_dofs=self.map_p if self.pressure_nullspace else None, timer=self.timer,
+            nullspace_dofs=self.map_p if self.pressure_nullspace else None,
+            fields=[("u", self.map_v), ("p", self.map_p)], timer=self.timer,
         )  # fmt: skip
         self._p_mean = fem.form(ufl.split(self.ns["new"])[1] * dx)
         self._volume = self.comm.allreduce(

@@ -281,6 +281,13 @@ def run(
                 row.update(diagnostics(info.dt))
                 row["mass_drift_rel"] = (row["mass"] - mass0) / abs(mass0) if mass0 else row["mass"] - mass0
                 row["cells"] = problem.mesh.topology.index_map(problem.mesh.topology.dim).size_global
+                if info.cuts and root:
+                    # every cut is logged (and is in the dt/cuts columns of timeseries.csv)
+                    msg = f"step {info.step}: dt cut {info.cuts} time(s) to {info.dt:.4g} at t = {info.t - info.dt:.6g}"
+                    with open(out / "cuts.log", "a") as fh:
+                        fh.write(msg + "\n")
+                    if bar is not None:
+                        bar.write(msg)
                 if root:
                     if csv_writer is None:
                         new = not csv_path.exists() or step0 == 0

@@ -176,16 +176,21 @@ def time_steps(
 
     A step whose sub-iterations do not converge raises :class:`SubIterationError`,
     or, with ``control.cut_steps``, is retried with Δt/2 (up to ``max_cuts``
-    times); the following step returns to ``dt``. The last step is shortened to
-    land on ``t_end``. ``should_stop`` is polled after each step.
+    times). The step controller then (``control.grow_after = 0``) returns to
+    ``dt`` at the next step, or (``grow_after = K > 0``) keeps the cut step and
+    doubles it after K consecutive steps converging in at most
+    ``control.grow_iterations`` sweeps, never beyond ``dt``. The last step is
+    shortened to land on ``t_end``. ``should_stop`` is polled after each step.
     """
     if dt <= 0:
         raise ValueError(f"dt must be > 0, got {dt!r}")
     t = t0
     n = step0
     tiny = 1e-9 * dt
+    current = dt
+    easy = 0
     while t < t_end - tiny:
-        step_dt = min(dt, t_end - t)
+        step_dt = min(current, t_end - t)
         cuts = 0
         while True:
             problem.prepare_step(t, step_dt)
@@ -199,6 +204,15 @@ def time_steps(
         problem.finish_step()
         t += step_dt
         n += 1
+        if control.grow_after > 0:
+            if cuts:
+                current, easy = step_dt, 0
+            elif result.iterations <= control.grow_iterations:
+                easy += 1
+                if easy >= control.grow_after and current < dt:
+                    current, easy = min(2.0 * current, dt), 0
+            else:
+                easy = 0
         yield StepInfo(n, t, step_dt, result.iterations, result.status, result.last, cuts)
         if should_stop is not None and should_stop():
             return

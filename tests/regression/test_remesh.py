@@ -111,3 +111,36 @@ def test_restart_across_a_remesh_equals_uninterrupted(tmp_path):
 def test_remesh_config_rejections(sets, match):
     with pytest.raises(ConfigError, match=match):
         _case(sets)
+
+
+MPI_RUN = """
+import csv, json
+from mpi4py import MPI
+from diffuse_fsi.cases import builtin_case_files
+from diffuse_fsi.config import load_case
+from diffuse_fsi.runner import run
+case = load_case(builtin_case_files()["falling-ball-case1"], SETS)
+run(case, OUT, end_time=0.0006, quiet=True)
+run(case, OUT, restart=True, quiet=True)
+if MPI.COMM_WORLD.rank == 0:
+    print(json.dumps(list(csv.DictReader(open(OUT + "/timeseries.csv")))))
+"""
+
+
+@pytest.mark.mpi
+def test_remeshing_under_mpi_matches_serial(tmp_path, mpi_runner):
+    """Remeshing (and a restart across a remesh) on 2 ranks: the same meshes (cell
+    counts) and the serial time series to 1e-9 (measured 2e-13)."""
+    sets = REMESH + ["time.end=0.0012"]
+    run(load_case(builtin_case_files()["falling-ball-case1"], sets), tmp_path / "serial", quiet=True)
+    serial = _rows(tmp_path / "serial" / "timeseries.csv")
+    parallel = mpi_runner(f"SETS = {sets!r}\nOUT = {str(tmp_path / 'mpi')!r}\n" + MPI_RUN)
+    assert len(parallel) == len(serial) == 6
+    worst = 0.0
+    for rp, rs in zip(parallel, serial):
+        assert rp["cells"] == rs["cells"]
+        for key in ("mass", "centroid_y", "velocity_y", "kinetic_energy"):
+            a, b = float(rp[key]), float(rs[key])
+            worst = max(worst, abs(a - b) / max(abs(b), 1e-14))
+            assert a == pytest.approx(b, rel=1e-9, abs=1e-14), (rs["step"], key)
+    print("worst relative difference", worst)

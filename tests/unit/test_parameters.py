@@ -240,3 +240,9 @@ def test_viscosity_interpolation_rejections():
         Physics(viscosity_interpolation="geometric")
     with pytest.raises(ParameterError, match="mu_F > 0 and mu_S > 0"):
         Physics(viscosity_interpolation="harmonic", mu_S=0.0)
+
+
+@pytest.mark.parametrize("kwargs", [{"grow_after": -1}, {"grow_iterations": 0}])
+def test_step_controller_rejections(kwargs):
+    with pytest.raises(ParameterError, match="grow"):
+        SubIterationControl(**kwargs)

@@ -404,3 +404,34 @@ def test_aitken_factor_is_clipped():
     assert result.status == CONVERGED
     assert max(result.omegas) == pytest.approx(1.5)
     assert min(result.omegas) >= control.omega_min
+
+
+class HardPhaseFake(FakeProblem):
+    """Sweeps contract only for Δt ≤ 0.03 while t < 0.3 (a hard phase), for any Δt after."""
+
+    def prepare_step(self, t_n: float, dt: float) -> None:
+        super().prepare_step(t_n, dt)
+        hard = t_n < 0.3 - 1e-12 and dt > 0.03 * (1 + 1e-12)
+        self.rates = {"v": 1.5 if hard else 0.2, "phi": 0.2}
+
+
+def test_step_controller_keeps_the_cut_step_and_grows_it_back():
+    """grow_after = 2: after the cut to 0.025 the controller stays there, tries 0.05
+    after two easy steps (fails and is cut in the hard phase), and once the hard
+    phase is over grows back to the nominal 0.1 and stays there."""
+    control = SubIterationControl(max_iter=12, cut_steps=True, max_cuts=6, grow_after=2, grow_iterations=20)
+    fake = HardPhaseFake({"v": 0.2, "phi": 0.2}, offset=1e-2)
+    infos = list(time_steps(fake, dt=0.1, t_end=1.0, control=control))
+    assert infos[-1].t == pytest.approx(1.0, abs=1e-12)
+    dts = [i.dt for i in infos]
+    assert max(d for i, d in zip(infos, dts) if i.t <= 0.3 + 1e-12) <= 0.03
+    assert dts[-1] == pytest.approx(0.1) and dts[-2] == pytest.approx(0.1)
+    assert max(dts) <= 0.1 + 1e-15
+    # fewer failed attempts than returning to 0.1 after every step
+    legacy = HardPhaseFake({"v": 0.2, "phi": 0.2}, offset=1e-2)
+    list(time_steps(legacy, dt=0.1, t_end=1.0, control=SubIterationControl(max_iter=12, cut_steps=True)))
+    attempts = len(fake.prepared) - len(infos)
+    attempts_legacy = len(legacy.prepared) - legacy.finished
+    assert attempts < attempts_legacy, (attempts, attempts_legacy)
+    # every cut is reported on its step
+    assert sum(i.cuts for i in infos) == attempts

@@ -69,3 +69,31 @@ def test_falling_sphere_3d():
     Bn = problem.B["n"]
     dev = comm.allreduce(fem.assemble_scalar(fem.form(ufl.inner(Bn - ufl.Identity(3), Bn - ufl.Identity(3)) * ufl.dx)), op=MPI.SUM)
     assert math.sqrt(dev) < 1e-2, math.sqrt(dev)
+
+
+def test_iterative_solver_path_matches_direct_on_the_3d_sphere(tmp_path):
+    """The shipped 3D case (tiny preset): Navier–Stokes by FGMRES + fieldsplit/Schur
+    (GAMG, Jacobi on selfp) and B by GMRES + block-Jacobi ILU give the direct (MUMPS)
+    time series to 1e-8 (measured 8e-11 in the velocity)."""
+    import csv
+
+    from diffuse_fsi.cases import builtin_case_files
+    from diffuse_fsi.config import load_case
+    from diffuse_fsi.runner import run
+
+    path = builtin_case_files()["falling-sphere-3d"]
+    iterative = load_case(path, ["output.figures=false"], preset="tiny")
+    assert iterative.solvers.navier_stokes["pc_type"] == "fieldsplit"
+    direct = load_case(path, ["output.figures=false", 'solvers.navier_stokes={pc_type="lu", ksp_type="preonly"}',
+                              'solvers.elastic_tensor={pc_type="lu", ksp_type="preonly"}'], preset="tiny")  # fmt: skip
+    rows = {}
+    for label, case in (("iterative", iterative), ("direct", direct)):
+        run(case, tmp_path / label, quiet=True)
+        with open(tmp_path / label / "timeseries.csv", newline="") as fh:
+            rows[label] = list(csv.DictReader(fh))
+    assert len(rows["direct"]) == len(rows["iterative"]) == 3
+    for ri, rd in zip(rows["iterative"], rows["direct"]):
+        assert ri["status"] == "converged"
+        for key in ("velocity_z", "kinetic_energy", "centroid_z", "mass"):
+            assert float(ri[key]) == pytest.approx(float(rd[key]), rel=1e-8, abs=1e-14), key
+    assert float(rows["iterative"][-1]["velocity_z"]) < 0.0
