@@ -134,9 +134,12 @@ class Output:
 @dataclass(frozen=True)
 class Numerics:
     """``mass_correction``: after each step add c·(1 − φ²)₊ to φ with c chosen so
-    that ∫φ equals its initial value (SPEC §6.7)."""
+    that ∫φ equals its initial value (SPEC §6.7). ``scheme``: "partitioned"
+    (Algorithm 1) or "monolithic" (the same half-step system by Newton, SNES;
+    :mod:`diffuse_fsi.monolithic`; Galerkin terms only)."""
 
     mass_correction: bool = True
+    scheme: str = "partitioned"
 
 
 @dataclass(frozen=True)
@@ -369,6 +372,10 @@ def validate(case: Case) -> Case:
     for i, box in enumerate(m.boxes):
         if len(box.lower) != d or len(box.upper) != d or not box.h > 0:
             raise ConfigError(f"mesh.boxes[{i}]: lower/upper with {d} coordinates and h > 0 expected")
+    if case.numerics.scheme not in ("partitioned", "monolithic"):
+        raise ConfigError(f"numerics.scheme must be partitioned or monolithic, got {case.numerics.scheme!r}")
+    if case.numerics.scheme == "monolithic" and case.stabilisation.active:
+        raise ConfigError("numerics.scheme = monolithic has no stabilisation terms: set the stabilisation.* keys to 0")
     o = case.output
     if o.fields_every < 0 or o.checkpoint_every < 0:
         raise ConfigError("output.fields_every and output.checkpoint_every must be >= 0 (0: off)")

@@ -220,6 +220,7 @@ def run_level(
     *,
     discretisation: Discretisation = Discretisation(),
     progress: Any = None,
+    scheme: str = "partitioned",
 ) -> LevelResult:
     """run(level) -> errors: one level of the convergence study."""
     timer = PhaseTimer()
@@ -229,7 +230,14 @@ def run_level(
     iters: list[int] = []
     statuses: dict[str, int] = {}
     series: list[dict[str, float]] = []
-    steps: Iterator[StepInfo] = time_steps(problem, dt=dt, t_end=case.t_end, control=case.control)
+    driver: Any = problem
+    if scheme == "monolithic":
+        from diffuse_fsi.monolithic import MonolithicProblem
+
+        driver = MonolithicProblem(problem)
+    elif scheme != "partitioned":
+        raise ValueError(f"scheme must be 'partitioned' or 'monolithic', got {scheme!r}")
+    steps: Iterator[StepInfo] = time_steps(driver, dt=dt, t_end=case.t_end, control=case.control)
     info = None
     for info in steps:
         iters.append(info.subiterations)

@@ -192,6 +192,8 @@ class FSIProblem:
         mesh.topology.create_connectivity(fdim, mesh.topology.dim)
         self._velocity_data: list[tuple[fem.Function, fem.Expression | None, str]] = []
         self.bcs_ns: list[fem.DirichletBC] = []
+        #: (spec, value at t^{n+1/2}) per velocity condition, for other solvers
+        self.velocity_half_values: list[tuple[VelocityDirichlet, fem.Function]] = []
         self.bcs_proj: list[fem.DirichletBC] = []
         for bc in velocity_bcs:
             c = bc.component
@@ -205,6 +207,7 @@ class FSIProblem:
                     expr = fem.Expression(bc.value(x, self.t), V_val.element.interpolation_points)
                 self._velocity_data.append((g, expr, target))
                 if target == "half":
+                    self.velocity_half_values.append((bc, g))
                     dofs = fem.locate_dofs_topological((W_sub, V_val), fdim, bc.facets)
                     bc_list.append(fem.dirichletbc(g, dofs, W_sub))
                 elif c is None:
@@ -215,6 +218,7 @@ class FSIProblem:
                     bc_list.append(fem.dirichletbc(g, dofs, V_sub))
         self.bcs_ch: list[fem.DirichletBC] = []
         self._phase_bc_dofs: list[tuple[np.ndarray, float]] = []
+        self.phase_bc_specs = list(phase_bcs)
         for bc in phase_bcs:
             g = fem.Function(self.V_phi)
             g.x.array[:] = bc.value

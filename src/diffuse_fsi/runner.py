@@ -272,7 +272,12 @@ def run(
     try:
         while True:
             remesh_now = False
-            for info in time_steps(problem, dt=case.time.dt, t_end=t_end, t0=t, step0=step,
+            driver = problem
+            if case.numerics.scheme == "monolithic":
+                from diffuse_fsi.monolithic import MonolithicProblem
+
+                driver = MonolithicProblem(problem)
+            for info in time_steps(driver, dt=case.time.dt, t_end=t_end, t0=t, step0=step,
                                    control=case.subiterations, should_stop=stopper):  # fmt: skip
                 step, t = info.step, info.t
                 iters.append(info.subiterations)
