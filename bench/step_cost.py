@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import resource
 import time
 from collections import defaultdict
 from pathlib import Path
@@ -96,6 +97,8 @@ def main() -> None:
         "subiterations_mean": sum(iters) / len(iters),
         "cuts": cuts,
         "phases": dict(phases),
+        # peak resident memory of each rank (ru_maxrss is in KiB on Linux)
+        "max_rss_mb_per_rank": [m / 1024.0 for m in comm.allgather(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)],
         "unknowns": {
             "navier_stokes": problem.W_ns.dofmap.index_map.size_global * problem.W_ns.dofmap.index_map_bs,
             "cahn_hilliard": problem.W_ch.dofmap.index_map.size_global * problem.W_ch.dofmap.index_map_bs,
@@ -105,6 +108,7 @@ def main() -> None:
     if comm.rank == 0:
         print(f"{what}: {args.steps} steps after the first, {comm.size} rank(s), dt = {dt:g}")
         print(f"  unknowns: {out['unknowns']}")
+        print(f"  peak memory per rank: {', '.join(f'{m:.0f} MB' for m in out['max_rss_mb_per_rank'])}")
         print(f"  set-up {setup_s:.2f} s, first step {first_s:.2f} s ({first.subiterations} sub-iterations)")
         print(f"  {per_step:.3f} s per step, {out['subiterations_mean']:.2f} sub-iterations per step "
               f"({out['time_per_subiteration_s']:.3f} s each), {cuts} cuts")  # fmt: skip

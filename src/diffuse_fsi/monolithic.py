@@ -22,6 +22,7 @@ afterwards) are imposed as Dirichlet conditions.
 
 from __future__ import annotations
 
+import math
 from typing import Any, Callable
 
 import basix.ufl
@@ -36,12 +37,11 @@ from diffuse_fsi.problem import FSIProblem
 
 SNES_OPTIONS = {
     "snes_type": "newtonls",
-    "snes_linesearch_type": "basic",
+    "snes_linesearch_type": "bt",
     "snes_rtol": 1e-12,
     "snes_atol": 1e-12,
     "snes_stol": 0.0,
     "snes_max_it": 25,
-    "snes_error_if_not_converged": True,
     "ksp_type": "preonly",
     "pc_type": "lu",
     "pc_factor_mat_solver_type": "mumps",
@@ -124,6 +124,7 @@ class MonolithicProblem:
             F, self.U, bcs=self.bcs, petsc_options_prefix=f"dfsi_mono_{id(self)}_", petsc_options=options,
         )  # fmt: skip
         self.newton_iterations: list[int] = []
+        self._failed = False
 
     def _boundary_conditions(self) -> list[fem.DirichletBC]:
         """The partitioned problem's Dirichlet data on the monolithic sub-spaces
@@ -173,7 +174,9 @@ class MonolithicProblem:
         return [("monolithic", self.solve)]
 
     def increments(self) -> dict[str, float]:
-        return {}  # one Newton solve is the converged half step
+        # one converged Newton solve is the half step; a failed one reads as a
+        # divergence, so that the step controller can cut the step
+        return {"newton": math.inf} if self._failed else {}
 
     def finish_step(self) -> None:
         self.p.finish_step()
@@ -184,7 +187,9 @@ class MonolithicProblem:
             self._gather()
         with p.timer("monolithic", "solve"):
             self.nonlinear.solve()
-        self.newton_iterations.append(self.nonlinear.solver.getIterationNumber())
+        snes = self.nonlinear.solver
+        self._failed = snes.getConvergedReason() <= 0
+        self.newton_iterations.append(snes.getIterationNumber())
         with p.timer("monolithic", "other"):
             self._scatter()
 

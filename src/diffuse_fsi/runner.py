@@ -84,13 +84,14 @@ class Checkpoint:
     def _file(self) -> Path:
         return self.dir / f"rank{self.comm.rank:04d}_of_{self.comm.size:04d}.npz"
 
-    def save(self, problem: Any, step: int, t: float) -> None:
+    def save(self, problem: Any, step: int, t: float, controller: tuple[float | None, int] = (None, 0)) -> None:
         self.dir.mkdir(parents=True, exist_ok=True)
         arrays = {}
         for group, levels in (("ch", problem.ch), ("B", problem.B), ("ns", problem.ns)):
             for key in ("n", "nm1"):
                 arrays[f"{group}_{key}"] = levels[key].x.array
-        meta = {"step": step, "t": t, "dt_prev": problem.dt_prev, "mass_target": problem.mass_target}
+        meta = {"step": step, "t": t, "dt_prev": problem.dt_prev, "mass_target": problem.mass_target,
+                "next_dt": controller[0], "easy_steps": controller[1]}  # fmt: skip
         points = getattr(problem, "mesh_points", None)
         if points is not None and self.comm.rank == 0:
             # the interface points the current mesh was built from (diffuse_fsi.remesh)
@@ -110,7 +111,7 @@ class Checkpoint:
     def exists(self) -> bool:
         return bool(self.comm.allreduce(self._file().exists(), op=MPI.LAND))
 
-    def load(self, problem: Any) -> tuple[int, float]:
+    def load(self, problem: Any) -> tuple[int, float, tuple[float | None, int]]:
         if not self.exists():
             raise FileNotFoundError(
                 f"no checkpoint for {self.comm.size} rank(s) in {self.dir} (restart with the rank count that wrote it)"
@@ -125,7 +126,7 @@ class Checkpoint:
         meta = json.loads(str(data["meta"]))
         problem.dt_prev = meta["dt_prev"]
         problem.mass_target = meta["mass_target"]
-        return int(meta["step"]), float(meta["t"])
+        return int(meta["step"]), float(meta["t"]), (meta.get("next_dt"), int(meta.get("easy_steps", 0)))
 
 
 class FieldWriter:
@@ -234,9 +235,10 @@ def run(
     problem.mesh_points = points
     diagnostics = Diagnostics(problem)
     step0, t0 = 0, 0.0
+    controller: tuple[float | None, int] = (None, 0)  # step controller state, kept across restarts and remeshes
     csv_path = out / "timeseries.csv"
     if restart:
-        step0, t0 = ckpt.load(problem)
+        step0, t0, controller = ckpt.load(problem)
         if root and csv_path.exists():
             _truncate_csv(csv_path, step0)
     t_end = case.time.end if end_time is None else end_time
@@ -278,8 +280,9 @@ def run(
 
                 driver = MonolithicProblem(problem)
             for info in time_steps(driver, dt=case.time.dt, t_end=t_end, t0=t, step0=step,
-                                   control=case.subiterations, should_stop=stopper):  # fmt: skip
-                step, t = info.step, info.t
+                                   control=case.subiterations, should_stop=stopper,
+                                   dt_start=controller[0], easy_start=controller[1]):  # fmt: skip
+                step, t, controller = info.step, info.t, (info.next_dt, info.easy_steps)
                 iters.append(info.subiterations)
                 row = {"step": info.step, "t": info.t, "dt": info.dt, "subiterations": info.subiterations,
                        "status": info.status, "cuts": info.cuts}  # fmt: skip
@@ -313,7 +316,7 @@ def run(
                     # the checkpoint of this step is written on the new mesh, after the transfer
                     break
                 if case.output.checkpoint_every and step % case.output.checkpoint_every == 0:
-                    ckpt.save(problem, step, t)
+                    ckpt.save(problem, step, t, controller)
                 if bar is not None:
                     bar.set_postfix(t=f"{t:.4g}", subit=info.subiterations, gap=f"{row.get('gap_bottom', float('nan')):.3g}")
                     bar.update(1)
@@ -321,7 +324,7 @@ def run(
                 if remesh_now and bar is not None:
                     bar.update(1)
                 if remesh_now:
-                    ckpt.save(problem, step, t)
+                    ckpt.save(problem, step, t, controller)
                     stopped = True
                 break
             problem, entry = _remesh(case, problem, comm, timer)
@@ -332,13 +335,13 @@ def run(
                 writer.close()
                 writer = field_writer(step)
             if case.output.checkpoint_every and step % case.output.checkpoint_every == 0:
-                ckpt.save(problem, step, t)
+                ckpt.save(problem, step, t, controller)
             if bar is not None:
                 bar.set_postfix(t=f"{t:.4g}", cells=entry["cells"])
                 bar.update(1)
         stopped = stopped or stopper.flag or t < t_end - 1e-9 * case.time.dt
     except SubIterationError as exc:
-        ckpt.save(problem, step, t)  # the last accepted state
+        ckpt.save(problem, step, t, controller)  # the last accepted state
         if root:
             (out / "FAILED").write_text(str(exc) + "\n")
         raise
@@ -358,7 +361,7 @@ def run(
                 if new:
                     w.writeheader()
                 w.writerows(remesh_log)
-    ckpt.save(problem, step, t)
+    ckpt.save(problem, step, t, controller)
     if root:
         (out / "timings.json").write_text(json.dumps(timer.as_dict(), indent=2))
     if case.output.figures and root and problem.dim == 2:

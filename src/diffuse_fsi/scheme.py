@@ -160,6 +160,8 @@ class StepInfo:
     status: str  # converged | stalled
     increments: dict[str, float]
     cuts: int = 0
+    next_dt: float = 0.0  # the step controller's state: Δt for the next step,
+    easy_steps: int = 0  # and the count of easy steps since the last change
 
 
 def time_steps(
@@ -171,6 +173,8 @@ def time_steps(
     step0: int = 0,
     control: SubIterationControl = SubIterationControl(),
     should_stop: Callable[[], bool] | None = None,
+    dt_start: float | None = None,
+    easy_start: int = 0,
 ) -> Iterator[StepInfo]:
     """Advance from ``t0`` to ``t_end`` with steps ``dt``; yield after each step.
 
@@ -181,14 +185,16 @@ def time_steps(
     doubles it after K consecutive steps converging in at most
     ``control.grow_iterations`` sweeps, never beyond ``dt``. The last step is
     shortened to land on ``t_end``. ``should_stop`` is polled after each step.
+    ``dt_start`` (default ``dt``) and ``easy_start`` are the controller's state to
+    begin with (a restart continues with ``next_dt`` and ``easy_steps`` of the last step).
     """
     if dt <= 0:
         raise ValueError(f"dt must be > 0, got {dt!r}")
     t = t0
     n = step0
     tiny = 1e-9 * dt
-    current = dt
-    easy = 0
+    current = dt if dt_start is None else min(dt_start, dt)
+    easy = easy_start
     while t < t_end - tiny:
         step_dt = min(current, t_end - t)
         cuts = 0
@@ -213,6 +219,7 @@ def time_steps(
                     current, easy = min(2.0 * current, dt), 0
             else:
                 easy = 0
-        yield StepInfo(n, t, step_dt, result.iterations, result.status, result.last, cuts)
+        next_dt = current if control.grow_after > 0 else dt
+        yield StepInfo(n, t, step_dt, result.iterations, result.status, result.last, cuts, next_dt, easy)
         if should_stop is not None and should_stop():
             return

@@ -17,7 +17,7 @@ from diffuse_fsi.config import load_case
 from diffuse_fsi.runner import run
 
 REGRESSION = [
-    "domain.cells=[16, 16]", "mesh.boxes=[]", "physics.eps=0.07", "time.dt=5e-4", "time.end=0.01",
+    "domain.cells=[16, 16]", "mesh.boxes=[]", "mesh.band_h=0", "mesh.remesh_every=0", "physics.eps=0.07", "time.dt=5e-4", "time.end=0.01",
     "subiterations.tol=1e-8", "output.fields_every=0", "output.checkpoint_every=0",
     "output.snapshots=[]", "output.figures=false",
 ]  # fmt: skip

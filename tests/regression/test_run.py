@@ -15,7 +15,7 @@ from diffuse_fsi.config import load_case
 from diffuse_fsi.runner import run
 
 COARSE = [
-    "domain.cells=[12, 12]", "mesh.boxes=[]", "physics.eps=0.1", "time.dt=2e-4",
+    "domain.cells=[12, 12]", "mesh.boxes=[]", "mesh.band_h=0", "mesh.remesh_every=0", "physics.eps=0.1", "time.dt=2e-4",
     "output.fields_every=2", "output.checkpoint_every=2", "output.snapshots=[0.0, 0.0008]",
     "output.figures=false",
 ]  # fmt: skip
@@ -60,7 +60,7 @@ def test_cli_smoke_and_errors(tmp_path):
     for args, needle in (
         (["run", "no-such-case"], "unknown case"),
         (["run", "falling-ball-case1", "--set", "physics.mu_S=-1"], "mu_S"),
-        (["run", "falling-ball-case1", "--set", "domain.cells=[8, 8]", "--set", "mesh.boxes=[]"], "cannot resolve"),
+        (["run", "falling-ball-case1", "--set", "domain.cells=[8, 8]", "--set", "mesh.band_h=0", "--set", "mesh.remesh_every=0"], "cannot resolve"),
         (["convergence", "mms-case9"], "unknown case"),
         (["convergence", "mms-case1", "--levels", "2,1"], "--levels"),
     ):

@@ -57,7 +57,7 @@ def test_precedence_defaults_file_set():
         ("subiterations.tol=-1.0", "tol"),
         ("subiterations.cut_steps=\"yes\"", "subiterations.cut_steps"),
         ("physics.body_force=[0.0, -1.0, 0.0]", "physics.body_force"),
-        ("mesh.band_h=0.01", "mesh.band_width"),
+        ("mesh.band_width=0.0", "mesh.band_width"),
         ("discretisation.degree_v=1", "degree_v"),
         ("output.fields_every=-1", "output.fields_every"),
     ],

@@ -435,3 +435,21 @@ def test_step_controller_keeps_the_cut_step_and_grows_it_back():
     assert attempts < attempts_legacy, (attempts, attempts_legacy)
     # every cut is reported on its step
     assert sum(i.cuts for i in infos) == attempts
+
+
+def test_step_controller_state_carries_over_a_restart():
+    """Stopping after step k and continuing with dt_start = next_dt of step k gives the
+    uninterrupted sequence of step sizes (restarts and remeshes do this)."""
+    control = SubIterationControl(max_iter=12, cut_steps=True, grow_after=2, grow_iterations=20)
+    full = [i.dt for i in time_steps(HardPhaseFake({"v": 0.2, "phi": 0.2}, offset=1e-2), dt=0.1, t_end=1.0,
+                                     control=control)]  # fmt: skip
+    fake = HardPhaseFake({"v": 0.2, "phi": 0.2}, offset=1e-2)
+    first = []
+    for info in time_steps(fake, dt=0.1, t_end=1.0, control=control):
+        first.append(info)
+        if len(first) == 5:
+            break
+    last = first[-1]
+    rest = [i.dt for i in time_steps(fake, dt=0.1, t_end=1.0, t0=last.t, step0=last.step, control=control,
+                                     dt_start=last.next_dt, easy_start=last.easy_steps)]  # fmt: skip
+    assert [i.dt for i in first] + rest == pytest.approx(full, abs=1e-15)

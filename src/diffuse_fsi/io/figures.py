@@ -170,18 +170,20 @@ def plot_timeseries(out: Path) -> Path | None:
     t = col("t")
     panels = [
         ("centroid_y", "structure centroid y"),
-        ("gap_bottom", "gap to bottom wall"),
+        ("gap_bottom_interp" if "gap_bottom_interp" in rows[0] else "gap_bottom", "gap to bottom wall"),
         ("velocity_y", "structure velocity y"),
-        (None, "energies"),
+        (None, "energies: E(t) − E(0)"),
         ("mass_drift_rel", r"relative drift of $\int\varphi$"),
         ("subiterations", "sub-iterations per step"),
     ]
     fig, axes = plt.subplots(2, 3, figsize=(12, 6))
     for ax, (key, title) in zip(axes.ravel(), panels):
         if key is None:
+            # ½∫G tr B carries a large constant (the paper's energy): plot changes
             for k in ("kinetic_energy", "elastic_energy", "interface_energy", "total_energy"):
                 if col(k):
-                    ax.plot(t, col(k), label=k.replace("_energy", ""))
+                    e = col(k)
+                    ax.plot(t, [x - e[0] for x in e], label=k.replace("_energy", ""))
             ax.legend(fontsize=7)
         elif col(key):
             ax.plot(t, col(key))
