@@ -4,6 +4,7 @@
     diffuse-fsi convergence CASE [--levels 0,1,2,3] [--out DIR] [--quiet]
     diffuse-fsi run CASE [--out DIR] [--preset P] [--set k=v]... [--end-time T] [--restart DIR] [--quiet]
     diffuse-fsi plot DIR
+    diffuse-fsi study CASE --eps E1,E2,... [--scale KEY=C]... [--preset P] [--set k=v]... [--end-time T] [--out DIR]
 
 Bad input (unknown case, bad level list, invalid parameters) gives a one-line
 error on stderr and exit status 2, before anything is computed.
@@ -63,6 +64,16 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--end-time", type=float, default=None, help="stop at this time instead of time.end")
     run.add_argument("--restart", default=None, metavar="DIR", help="continue the run in DIR from its checkpoint")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
+    st = sub.add_parser("study", help="run a case over a list of eps and tabulate contact time, rebound, ...")
+    st.add_argument("case", help="built-in case name or path to a case .toml")
+    st.add_argument("--eps", required=True, help="comma-separated interface widths, e.g. 0.02,0.01,0.005")
+    st.add_argument("--scale", action="append", default=[], metavar="KEY=C",
+                    help="set KEY = C * eps for each eps (e.g. mesh.band_h=1.0), repeatable")  # fmt: skip
+    st.add_argument("--preset", default=None)
+    st.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    st.add_argument("--end-time", type=float, default=None)
+    st.add_argument("--out", default=None, help="output directory (default results/NAME-eps-study)")
+    st.add_argument("--quiet", action="store_true")
     plot = sub.add_parser("plot", help="rebuild the figures of a run directory from its files")
     plot.add_argument("dir")
     return parser
@@ -129,6 +140,44 @@ def _cmd_run(args: argparse.Namespace) -> int:
             f"mean sub-iterations {summary.subiterations_mean:.2f}; "
             f"relative drift of int(phi) {summary.mass_drift_rel:.2e}; results in {out}"
         )
+    return 0
+
+
+def _cmd_study(args: argparse.Namespace) -> int:
+    from mpi4py import MPI
+
+    from diffuse_fsi.cases import load_builtin_or_file
+    from diffuse_fsi.config import ConfigError
+
+    try:
+        eps_values = [float(e) for e in args.eps.split(",") if e.strip()]
+    except ValueError:
+        raise CLIError(f"--eps {args.eps!r}: expected comma-separated numbers") from None
+    if not eps_values or any(not e > 0 for e in eps_values):
+        raise CLIError(f"--eps {args.eps!r}: positive values expected")
+    scale = []
+    for text in args.scale:
+        key, _, c = text.partition("=")
+        try:
+            scale.append((key.strip(), float(c)))
+        except ValueError:
+            raise CLIError(f"--scale {text!r}: expected KEY=number") from None
+    try:  # every case of the study is validated before the first is run
+        cases = [
+            load_builtin_or_file(args.case, list(args.set) + [f"physics.eps={e!r}"] + [f"{k}={c * e!r}" for k, c in scale],
+                                 args.preset)
+            for e in eps_values
+        ]  # fmt: skip
+    except ConfigError as exc:
+        raise CLIError(str(exc)) from None
+    from diffuse_fsi.study import format_table, run_study
+
+    out = Path(args.out) if args.out else Path("results") / f"{cases[0].case.name}-eps-study"
+    table = run_study(args.case, eps_values, out, scale=scale, overrides=args.set, preset=args.preset,
+                      end_time=args.end_time, quiet=args.quiet)  # fmt: skip
+    if MPI.COMM_WORLD.rank == 0:
+        print(format_table(table))
+        print(f"wrote {out}/study.csv, study.json, study.png")
     return 0
 
 
@@ -217,6 +266,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _cmd_run(args)
         if args.command == "plot":
             return _cmd_plot(args)
+        if args.command == "study":
+            return _cmd_study(args)
     except CLIError as exc:
         print(f"diffuse-fsi: error: {exc}", file=sys.stderr)
         return USAGE_ERROR

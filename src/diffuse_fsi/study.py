@@ -1,0 +1,164 @@
+"""ε-studies (issue 5): one case run over a list of interface widths, with the mesh
+(and anything else) scaled with ε, and the contact quantities tabulated.
+
+    diffuse-fsi study falling-ball-case1 --eps 0.02,0.01,0.005 \\
+        --scale mesh.band_h=1.0 --scale mesh.band_width=6.0 --end-time 0.1 --out results/eps-study
+
+For each ε the case is run (``runner.run``) into ``OUT/eps_<ε>/`` with
+``physics.eps = ε`` and each ``--scale KEY=c`` setting ``KEY = c·ε``; then
+``OUT/study.csv`` / ``study.json`` tabulate, per ε (see :func:`contact_metrics`):
+first contact time, lowest centroid height, rebound height, final position, ∫φ drift,
+and ``OUT/study.png`` plots centroid height and gap over time. Finished runs are
+reused (their ``timeseries.csv`` is read), so an interrupted study continues.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+from typing import Any, Sequence
+
+
+def contact_metrics(rows: Sequence[dict[str, Any]], h_contact: float) -> dict[str, float | None]:
+    """Contact quantities of a falling-body time series.
+
+    - ``contact_time``: first t with gap (interpolated, else nodal) below ``h_contact``
+      (one local mesh size), None if never;
+    - ``lowest_centroid_y`` and its time;
+    - ``rebound_height``: the rise of the centroid after its lowest point (max after
+      − min), 0 if it never rises;
+    - ``final_centroid_y``, ``final_gap``, ``final_velocity_y``, ``t_end``;
+    - ``max_mass_drift_rel``.
+    """
+    if not rows:
+        raise ValueError("empty time series")
+    gap_key = "gap_bottom_interp" if "gap_bottom_interp" in rows[0] else "gap_bottom"
+    t = [float(r["t"]) for r in rows]
+    y = [float(r["centroid_y"]) for r in rows]
+    gap = [float(r[gap_key]) for r in rows]
+    contact = next((ti for ti, g in zip(t, gap) if g < h_contact), None)
+    i_min = min(range(len(y)), key=y.__getitem__)
+    rebound = max(y[i_min:]) - y[i_min]
+    reopened = None
+    if contact is not None:
+        after = [g for ti, g in zip(t, gap) if ti >= contact]
+        reopened = max(after) - h_contact
+    return {
+        "contact_time": contact,
+        "lowest_centroid_y": y[i_min],
+        "lowest_time": t[i_min],
+        "rebound_height": rebound,
+        "gap_reopening_after_contact": reopened,
+        "final_centroid_y": y[-1],
+        "final_gap": gap[-1],
+        "final_velocity_y": float(rows[-1]["velocity_y"]),
+        "t_end": t[-1],
+        "max_mass_drift_rel": max(abs(float(r["mass_drift_rel"])) for r in rows),
+    }
+
+
+def _read(path: Path) -> list[dict[str, str]]:
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def run_study(
+    case_name: str,
+    eps_values: Sequence[float],
+    out: Path,
+    *,
+    scale: Sequence[tuple[str, float]] = (),
+    overrides: Sequence[str] = (),
+    preset: str | None = None,
+    end_time: float | None = None,
+    quiet: bool = True,
+    comm: Any = None,
+) -> list[dict[str, Any]]:
+    """Run the study (see the module docstring); returns one row per ε."""
+    from mpi4py import MPI
+
+    from diffuse_fsi.cases import load_builtin_or_file
+    from diffuse_fsi.runner import run
+    from diffuse_fsi.scheme import SubIterationError
+
+    comm = comm if comm is not None else MPI.COMM_WORLD
+    out = Path(out)
+    table = []
+    for eps in eps_values:
+        sets = list(overrides) + [f"physics.eps={eps!r}"] + [f"{k}={c * eps!r}" for k, c in scale]
+        case = load_builtin_or_file(case_name, sets, preset)
+        rdir = out / f"eps_{eps:g}"
+        t_target = case.time.end if end_time is None else end_time
+        status = "finished"
+        series = rdir / "timeseries.csv"
+        done = series.exists() and _read(series) and float(_read(series)[-1]["t"]) >= t_target - 1e-9 * case.time.dt
+        if not done:
+            restart = (rdir / "checkpoint").exists() and series.exists()
+            try:
+                run(case, rdir, restart=restart, end_time=end_time, quiet=quiet, comm=comm)
+            except SubIterationError as exc:
+                status = f"failed at t = {exc.t:.6g}"
+        rows = _read(series) if series.exists() else []
+        # contact: the gap below one local mesh size, the band's h (else the base mesh's)
+        h = case.mesh.band_h if case.mesh.band_h > 0 else min(
+            (u - lo) / n for lo, u, n in zip(case.domain.lower, case.domain.upper, case.domain.cells)
+        )  # fmt: skip
+        entry: dict[str, Any] = {"eps": eps, "h_contact": h, "status": status, "dir": str(rdir)}
+        if rows:
+            entry.update(contact_metrics(rows, h))
+        table.append(entry)
+    if comm.rank == 0:
+        write_outputs(out, table)
+    return table
+
+
+def write_outputs(out: Path, table: list[dict[str, Any]]) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "study.json").write_text(json.dumps(table, indent=2))
+    keys = sorted({k for row in table for k in row}, key=lambda k: (k != "eps", k))
+    with open(out / "study.csv", "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=keys)
+        w.writeheader()
+        w.writerows(table)
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    for row in table:
+        series = Path(row["dir"]) / "timeseries.csv"
+        if not series.exists():
+            continue
+        rows = _read(series)
+        t = [float(r["t"]) for r in rows]
+        gap_key = "gap_bottom_interp" if "gap_bottom_interp" in rows[0] else "gap_bottom"
+        axes[0].plot(t, [float(r["centroid_y"]) for r in rows], label=f"ε = {row['eps']:g}")
+        axes[1].plot(t, [float(r[gap_key]) for r in rows], label=f"ε = {row['eps']:g}")
+    axes[0].set_title("structure centroid y")
+    axes[1].set_title("gap to the bottom wall")
+    for ax in axes:
+        ax.set_xlabel("t")
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out / "study.png", dpi=130)
+    plt.close(fig)
+
+
+def format_table(table: list[dict[str, Any]]) -> str:
+    def f(v: Any) -> str:
+        if v is None:
+            return "-"
+        if isinstance(v, float):
+            return f"{v:.4g}" if math.isfinite(v) else str(v)
+        return str(v)
+
+    cols = ["eps", "contact_time", "lowest_centroid_y", "rebound_height", "final_centroid_y", "t_end",
+            "max_mass_drift_rel", "status"]  # fmt: skip
+    lines = ["  ".join(f"{c:>18}" for c in cols)]
+    for row in table:
+        lines.append("  ".join(f"{f(row.get(c)):>18}" for c in cols))
+    return "\n".join(lines)

@@ -1,0 +1,63 @@
+"""The ε-study command: metrics from a time series, and a tiny study end to end."""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+
+import pytest
+
+from diffuse_fsi.study import contact_metrics
+
+
+def _rows(ts, ys, gaps):
+    return [{"t": t, "centroid_y": y, "gap_bottom_interp": g, "velocity_y": 0.0, "mass_drift_rel": 1e-15}
+            for t, y, g in zip(ts, ys, gaps)]  # fmt: skip
+
+
+def test_contact_metrics_of_a_bounce():
+    """Falls, touches at t = 3, bottoms out at t = 4, rebounds by 0.2, settles."""
+    ts = [0, 1, 2, 3, 4, 5, 6, 7]
+    ys = [1.0, 0.8, 0.5, 0.3, 0.25, 0.45, 0.35, 0.3]
+    gaps = [0.8, 0.6, 0.3, 0.05, 0.01, 0.2, 0.1, 0.05]
+    m = contact_metrics(_rows(ts, ys, gaps), h_contact=0.1)
+    assert m["contact_time"] == 3
+    assert m["lowest_centroid_y"] == 0.25 and m["lowest_time"] == 4
+    assert m["rebound_height"] == pytest.approx(0.2)
+    assert m["gap_reopening_after_contact"] == pytest.approx(0.1)
+    assert m["final_centroid_y"] == 0.3
+
+
+def test_contact_metrics_without_contact():
+    m = contact_metrics(_rows([0, 1, 2], [1.0, 0.9, 0.7], [0.8, 0.7, 0.5]), h_contact=0.1)
+    assert m["contact_time"] is None and m["gap_reopening_after_contact"] is None
+    assert m["rebound_height"] == 0.0
+
+
+def test_study_cli_end_to_end(tmp_path):
+    """Two ε on a coarse mesh, two steps each: a table row per ε, the mesh scaled with ε."""
+    out = tmp_path / "study"
+    sets = ["domain.cells=[12, 12]", "mesh.band_h=0", "mesh.remesh_every=0", "time.dt=2e-4",
+            "output.fields=false", "output.figures=false", "output.snapshots=[]", "output.checkpoint_every=0"]  # fmt: skip
+    cmd = [sys.executable, "-m", "diffuse_fsi.cli", "study", "falling-ball-case1", "--eps", "0.12,0.09",
+           "--scale", "mesh.band_width=2.0", "--end-time", "0.0004", "--out", str(out), "--quiet"]  # fmt: skip
+    for s in sets:
+        cmd += ["--set", s]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    table = json.loads((out / "study.json").read_text())
+    assert [row["eps"] for row in table] == [0.12, 0.09]
+    assert all(row["status"] == "finished" and row["t_end"] == pytest.approx(0.0004) for row in table)
+    for row in table:
+        with open(f"{row['dir']}/case.toml") as fh:
+            text = fh.read()
+        assert f"band_width = {2.0 * row['eps']!r}" in text
+    assert (out / "study.png").exists()
+    with open(out / "study.csv", newline="") as fh:
+        assert len(list(csv.DictReader(fh))) == 2
+    # bad input: one line, exit 2
+    bad = subprocess.run([sys.executable, "-m", "diffuse_fsi.cli", "study", "falling-ball-case1", "--eps", "0.1,-1"],
+                         capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert bad.returncode == 2 and "--eps" in bad.stderr
