@@ -135,6 +135,8 @@ class Stabilisation:
     z + τ_M (v_κ·∇)z on the strong momentum residual, with the standard
     τ_M = c (4/Δt² + (2|v_κ|/h)² + 9 (4ν/h²)²)^(−1/2), ν = μ(φ)/ρ(φ). No PSPG
     (it spoils the weak divergence constraint of Taylor–Hood, SPEC §7.2).
+    ``supg_ns_tau = "steady"`` drops the 4/Δt² term: the transient τ_M vanishes as
+    Δt is cut, so step cuts remove the stabilisation where it is needed.
     ``grad_div``: C ρ(φ) h |v_κ| (∇·v, ∇·z), which penalises the divergence
     defect of the Taylor–Hood velocity.
     ``elastic_jacobian``: c (Δt/2) (G(φ) [∇(v − v_κ) B + B ∇(v − v_κ)ᵀ], ∇z) in
@@ -151,6 +153,7 @@ class Stabilisation:
     supg_B: float = 0.0
     supg_B_tau: str = "transient"
     supg_ns: float = 0.0
+    supg_ns_tau: str = "transient"
     grad_div: float = 0.0
     elastic_jacobian: float = 0.0
     quadrature_degree: int = 0
@@ -158,6 +161,8 @@ class Stabilisation:
     def __post_init__(self) -> None:
         _check_finite(self)
         _check_nonneg(self, "supg_B", "supg_ns", "grad_div", "elastic_jacobian", "quadrature_degree")
+        if self.supg_ns_tau not in ("transient", "steady"):
+            raise ParameterError(f"supg_ns_tau must be 'transient' or 'steady', got {self.supg_ns_tau!r}")
         if self.supg_B_tau not in ("transient", "streamline"):
             raise ParameterError(
                 f"supg_B_tau must be 'transient' or 'streamline', got {self.supg_B_tau!r}"

@@ -333,9 +333,8 @@ class FSIProblem:
         tau_M, grad_div, source_v = None, None, None
         if stab.supg_ns > 0:
             nu = mat.mu(phi_new) / mat.rho(phi_new)
-            tau_M = stab.supg_ns * (
-                (2.0 / hdt) ** 2 + (2.0 * speed / h) ** 2 + 9.0 * (4.0 * nu / h**2) ** 2
-            ) ** -0.5
+            transient = (2.0 / hdt) ** 2 if stab.supg_ns_tau == "transient" else 0.0
+            tau_M = stab.supg_ns * (transient + (2.0 * speed / h) ** 2 + 9.0 * (4.0 * nu / h**2) ** 2) ** -0.5
             if exact is not None:
                 source_v = momentum_strong_residual(
                     exact["v"], exact["p"], rho_v_t=exact["rho_v_t"], v_conv=exact["v"],

@@ -289,6 +289,7 @@ def run(
                 row.update(diagnostics(info.dt))
                 row["mass_drift_rel"] = (row["mass"] - mass0) / abs(mass0) if mass0 else row["mass"] - mass0
                 row["cells"] = problem.mesh.topology.index_map(problem.mesh.topology.dim).size_global
+                row["max_speed"] = _max_speed(problem)
                 if info.cuts and root:
                     # every cut is logged (and is in the dt/cuts columns of timeseries.csv)
                     msg = f"step {info.step}: dt cut {info.cuts} time(s) to {info.dt:.4g} at t = {info.t - info.dt:.6g}"
@@ -377,6 +378,14 @@ def run(
         subiterations_mean=float(np.mean(iters)) if iters else 0.0,
         mass_drift_rel=(mass - mass0) / abs(mass0) if mass0 else mass - mass0,
     )
+
+
+def _max_speed(problem: Any) -> float:
+    """max |vⁿ| over the velocity nodes (a local spike shows here long before the
+    mean velocity notices)."""
+    v = problem.ns["n"].x.array[problem.map_v].reshape(-1, problem.dim)
+    local = float(np.sqrt((v * v).sum(axis=1)).max(initial=0.0))
+    return float(problem.comm.allreduce(local, op=MPI.MAX))
 
 
 def _remesh(case: Case, problem: Any, comm: MPI.Comm, timer: PhaseTimer) -> tuple[Any, dict[str, float]]:

@@ -217,6 +217,8 @@ def test_stabilisation_rejects_negative(name):
 def test_stabilisation_rejects_unknown_tau_and_defaults_off():
     with pytest.raises(ParameterError, match="supg_B_tau"):
         Stabilisation(supg_B_tau="upwind")
+    with pytest.raises(ParameterError, match="supg_ns_tau"):
+        Stabilisation(supg_ns_tau="streamline")
     assert not Stabilisation().active
     assert Stabilisation(grad_div=0.5).active
 

@@ -382,9 +382,11 @@ def sheared_suction_p(x, t):
 
 
 STAB_NS = Stabilisation(supg_ns=1.0, grad_div=0.5)
+STAB_NS_STEADY = Stabilisation(supg_ns=1.0, supg_ns_tau="steady", grad_div=0.5)
 
 
-@pytest.mark.parametrize("stab", [Stabilisation(), STAB_NS], ids=["galerkin", "supg+grad-div"])
+@pytest.mark.parametrize("stab", [Stabilisation(), STAB_NS, STAB_NS_STEADY],
+                         ids=["galerkin", "supg+grad-div", "steady-supg+grad-div"])  # fmt: skip
 @pytest.mark.parametrize("flow, pressure", [(poiseuille, poiseuille_p), (sheared_suction, sheared_suction_p)])
 def test_navier_stokes_reproduces_polynomial_flow(flow, pressure, stab):
     """φ ≡ 1, G = 0 (no B sub-problem), v prescribed on all of ∂Ω from the exact
