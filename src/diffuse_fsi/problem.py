@@ -34,6 +34,7 @@ from diffuse_fsi.forms import (
 )
 from diffuse_fsi.linalg import LinearSolver
 from diffuse_fsi.materials import MaterialLaws
+from diffuse_fsi.forms.elastic_tensor import elastic_tensor_strong_residual
 from diffuse_fsi.forms.navier_stokes import momentum_strong_residual
 from diffuse_fsi.parameters import (
     Discretisation,
@@ -307,7 +308,10 @@ class FSIProblem:
                 else:
                     tau_B = stab.supg_B * ((2.0 / hdt) ** 2 + (2.0 * speed / h) ** 2) ** -0.5
                 if exact is not None:
-                    source_B = self._strong_B_source(exact)
+                    source_B = elastic_tensor_strong_residual(
+                        exact["B"], B_t=exact["B_t"], v=exact["v"], phi=exact["phi"], materials=mat,
+                        delta_stab=self.delta_stab,
+                    )  # fmt: skip
             F = elastic_tensor_residual(
                 Bt, A, B_t=(Bt - B_n) / hdt, v=v_k, phi=phi_new, materials=mat,
                 delta_stab=self.delta_stab, dx=dx, supg_tau=tau_B, source=source_B, dx_stab=dx_B,
@@ -430,19 +434,6 @@ class FSIProblem:
             "B_t": ufl.diff(B, tv),
             "rho_v_t": ufl.diff(mat.rho(phi) * v, tv),
         }
-
-    def _strong_B_source(self, exact: dict[str, Any]) -> Any:
-        """f_B of (m5) in strong form, for the streamline term of manufactured runs."""
-        mat = self.materials
-        I = ufl.Identity(self.dim)  # noqa: E741
-        B, v = exact["B"], exact["v"]
-        gv = ufl.grad(v)
-        upper = exact["B_t"] + ufl.dot(ufl.grad(B), v) - gv * B - B * gv.T
-        return (
-            mat.G(exact["phi"]) * upper
-            + mat.alpha(exact["phi"]) * (B - I)
-            - self.delta_stab * ufl.div(ufl.grad(B))
-        )
 
     def _build_diagnostics(self) -> None:
         dx = ufl.dx(domain=self.mesh)

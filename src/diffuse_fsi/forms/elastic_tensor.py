@@ -60,19 +60,35 @@ def elastic_tensor_residual(
         source: the strong right-hand side f_B in the streamline term.
         dx_stab: the measure of the streamline term (default ``dx``).
     """
-    d = len(v)
-    I = ufl.Identity(d)  # noqa: E741
-    grad_v = ufl.grad(v)
-    # upper-convected derivative  B_t + (v·∇)B − (∇v)B − B(∇v)ᵀ
-    upper_convected = B_t + ufl.dot(ufl.grad(B), v) - grad_v * B - B * grad_v.T
-    F = materials.G(phi) * ufl.inner(upper_convected, A) * dx
+    I = ufl.Identity(len(v))  # noqa: E741
+    F = materials.G(phi) * ufl.inner(upper_convected_derivative(B, B_t, v), A) * dx
     F += materials.alpha(phi) * ufl.inner(B - I, A) * dx
     F += delta_stab * ufl.inner(ufl.grad(B), ufl.grad(A)) * dx
     if supg_tau is not None:
         w = v if supg_velocity is None else supg_velocity
-        R = materials.G(phi) * upper_convected + materials.alpha(phi) * (B - I)
-        R -= delta_stab * ufl.div(ufl.grad(B))
+        R = elastic_tensor_strong_residual(B, B_t=B_t, v=v, phi=phi, materials=materials, delta_stab=delta_stab)
         if source is not None:
             R -= source
         F += supg_tau * ufl.inner(R, ufl.dot(ufl.grad(A), w)) * (dx if dx_stab is None else dx_stab)
     return F
+
+
+def upper_convected_derivative(B: Any, B_t: Any, v: Any) -> Any:
+    """B_t + (v·∇)B − (∇v)B − B(∇v)ᵀ."""
+    grad_v = ufl.grad(v)
+    return B_t + ufl.dot(ufl.grad(B), v) - grad_v * B - B * grad_v.T
+
+
+def elastic_tensor_strong_residual(
+    B: Any, *, B_t: Any, v: Any, phi: Any, materials: MaterialLaws, delta_stab: Any
+) -> Any:
+    """The strong form of (m5) matching the weak form term by term::
+
+        G(φ) [B_t + (v·∇)B − (∇v)B − B(∇v)ᵀ] + α(φ) (B − I) − δ_stab ΔB
+
+    (cell-wise; ΔB of a P1 field vanishes there). On the exact fields it is the
+    strong forcing f_B of manufactured solutions.
+    """
+    I = ufl.Identity(len(v))  # noqa: E741
+    R = materials.G(phi) * upper_convected_derivative(B, B_t, v) + materials.alpha(phi) * (B - I)
+    return R - delta_stab * ufl.div(ufl.grad(B))
