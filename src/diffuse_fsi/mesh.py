@@ -361,17 +361,27 @@ def refine_where(
         raise MeshError(f"times must be a non-negative integer, got {times!r}")
     if mode not in ("midpoint", "any_vertex"):
         raise MeshError(f"unknown mode {mode!r}; choose 'midpoint' or 'any_vertex'")
-    for _ in range(int(times)):
-        tdim = mesh.topology.dim
+
+    def select(mesh: dmesh.Mesh) -> np.ndarray:
         n = _num_owned_cells(mesh)
         if mode == "midpoint":
-            mask = _evaluate(marker, _midpoints(mesh, n), "marker", bool)
-            cells = np.flatnonzero(mask).astype(np.int32)
-        else:
-            mesh.topology.create_connectivity(0, tdim)
-            vertices = dmesh.locate_entities(mesh, 0, marker)
-            cells = dmesh.compute_incident_entities(mesh.topology, vertices, 0, tdim)
-            cells = cells[cells < n]
+            return np.flatnonzero(_evaluate(marker, _midpoints(mesh, n), "marker", bool)).astype(np.int32)
+        tdim = mesh.topology.dim
+        mesh.topology.create_connectivity(0, tdim)
+        vertices = dmesh.locate_entities(mesh, 0, marker)
+        cells = dmesh.compute_incident_entities(mesh.topology, vertices, 0, tdim)
+        return cells[cells < n]
+
+    return _refine_rounds(mesh, select, int(times), redistribute)
+
+
+def _refine_rounds(
+    mesh: dmesh.Mesh, select: Callable[[dmesh.Mesh], np.ndarray], rounds: int, redistribute: bool
+) -> dmesh.Mesh:
+    """Up to ``rounds`` rounds of refining the owned cells ``select(mesh)``; a round in
+    which no process selects a cell ends the loop."""
+    for _ in range(rounds):
+        cells = select(mesh)
         if not _any_global(mesh.comm, cells.size > 0):
             break
         mesh = _refine_cells(mesh, cells, redistribute)
@@ -390,15 +400,13 @@ def _refine_until(
     h_target = _check_positive("h_target", h_target)
     if isinstance(max_rounds, bool) or int(max_rounds) != max_rounds or max_rounds < 0:
         raise MeshError(f"max_rounds must be a non-negative integer, got {max_rounds!r}")
-    for _ in range(int(max_rounds)):
-        n = _num_owned_cells(mesh)
+
+    def select(mesh: dmesh.Mesh) -> np.ndarray:
         h = cell_sizes(mesh)
-        mask = (h > h_target) & region(_midpoints(mesh, n), h)
-        cells = np.flatnonzero(mask).astype(np.int32)
-        if not _any_global(mesh.comm, cells.size > 0):
-            break
-        mesh = _refine_cells(mesh, cells, redistribute)
-    return mesh
+        mask = (h > h_target) & region(_midpoints(mesh, _num_owned_cells(mesh)), h)
+        return np.flatnonzero(mask).astype(np.int32)
+
+    return _refine_rounds(mesh, select, int(max_rounds), redistribute)
 
 
 def refine_band(
