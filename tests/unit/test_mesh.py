@@ -324,12 +324,10 @@ def test_read_gmsh_missing_file(tmp_path: Path) -> None:
 
 
 def test_read_gmsh_without_gmsh(tmp_path: Path) -> None:
+    import importlib.util
+
     pytest.importorskip("dolfinx.io.gmsh")
-    try:
-        import gmsh  # noqa: F401
-    except ImportError:
-        pass
-    else:
+    if importlib.util.find_spec("gmsh") is not None:
         pytest.skip("gmsh is installed")
     path = tmp_path / "square.msh"
     path.write_text("$MeshFormat\n4.1 0 8\n$EndMeshFormat\n")
