@@ -76,14 +76,20 @@ def adapted_mesh(case: Any, points: np.ndarray, comm: MPI.Comm) -> Any:
     return meshing.refine_band(base, distance_to_points(points), m.band_width, m.band_h, max_rounds=m.max_rounds)
 
 
-def _interpolate(dst: fem.Function, src: fem.Function) -> None:
-    V_to = dst.function_space
-    tdim = V_to.mesh.topology.dim
-    n_cells = V_to.mesh.topology.index_map(tdim).size_local + V_to.mesh.topology.index_map(tdim).num_ghosts
-    cells = np.arange(n_cells, dtype=np.int32)
-    data = fem.create_interpolation_data(V_to, src.function_space, cells, padding=1e-11)
-    dst.interpolate_nonmatching(src, cells, data)
-    dst.x.scatter_forward()
+class _Interpolator:
+    """Non-matching interpolation from ``V_from`` to ``V_to`` (another mesh); the
+    point ownership data (the expensive part: locating the nodes of V_to in the old
+    mesh) is computed once and reused for every time level."""
+
+    def __init__(self, V_to: fem.FunctionSpace, V_from: fem.FunctionSpace) -> None:
+        tdim = V_to.mesh.topology.dim
+        imap = V_to.mesh.topology.index_map(tdim)
+        self.cells = np.arange(imap.size_local + imap.num_ghosts, dtype=np.int32)
+        self.data = fem.create_interpolation_data(V_to, V_from, self.cells, padding=1e-11)
+
+    def __call__(self, dst: fem.Function, src: fem.Function) -> None:
+        dst.interpolate_nonmatching(src, self.cells, self.data)
+        dst.x.scatter_forward()
 
 
 def transfer(old: Any, new: Any) -> dict[str, float]:
@@ -92,20 +98,24 @@ def transfer(old: Any, new: Any) -> dict[str, float]:
 
     Returns the ∫φ defect of the bare interpolation (before the correction) per level.
     """
-    sub = {"ch": [("map_phi", "V_phi"), ("map_m", "V_m")], "ns": [("map_v", "V_v"), ("map_p", "V_p")]}
+    # (mixed group, dof map of the sub-field, collapsed space of the sub-field)
+    fields = [("ch", "map_phi", "V_phi"), ("ch", "map_m", "V_m"), ("ns", "map_v", "V_v"), ("ns", "map_p", "V_p")]
     defects = {}
-    for key in ("n", "nm1"):
-        for group in ("ch", "ns"):
-            for map_name, space in sub[group]:
-                src = fem.Function(getattr(old, space))
-                src.x.array[:] = getattr(old, group)[key].x.array[getattr(old, map_name)]
-                src.x.scatter_forward()
-                dst = fem.Function(getattr(new, space))
-                _interpolate(dst, src)
-                getattr(new, group)[key].x.array[getattr(new, map_name)] = dst.x.array
-        if old.B_solver is not None:
-            _interpolate(new.B[key], old.B[key])
-        for levels in (new.ch, new.ns, new.B):
+    for group, map_name, space in fields:
+        interpolate = _Interpolator(getattr(new, space), getattr(old, space))
+        src = fem.Function(getattr(old, space))
+        dst = fem.Function(getattr(new, space))
+        for key in ("n", "nm1"):
+            src.x.array[:] = getattr(old, group)[key].x.array[getattr(old, map_name)]
+            src.x.scatter_forward()
+            interpolate(dst, src)
+            getattr(new, group)[key].x.array[getattr(new, map_name)] = dst.x.array
+    if old.B_solver is not None:
+        interpolate = _Interpolator(new.V_B, old.V_B)
+        for key in ("n", "nm1"):
+            interpolate(new.B[key], old.B[key])
+    for levels in (new.ch, new.ns, new.B):
+        for key in ("n", "nm1"):
             levels[key].x.scatter_forward()
     for levels in (new.ch, new.ns, new.B):
         levels["prev"].x.array[:] = levels["n"].x.array
