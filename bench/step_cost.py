@@ -33,10 +33,9 @@ def build(args: argparse.Namespace, timer: PhaseTimer):
     """(problem, dt, control, description) of a run case or a manufactured level."""
     comm = MPI.COMM_WORLD
     if args.case.startswith("mms-"):
-        from diffuse_fsi.cli import _mms_overrides
-        from diffuse_fsi.mms import MMS_CASES, build_problem
+        from diffuse_fsi.mms import MMS_CASES, build_problem, with_overrides
 
-        case = _mms_overrides(MMS_CASES[args.case], args.set)
+        case = with_overrides(MMS_CASES[args.case], args.set)
         problem, dt = build_problem(case, args.level, comm, timer=timer)
         return problem, dt, case.control, f"{args.case} level {args.level}"
     from diffuse_fsi.cases import build_problem, load_builtin_or_file

@@ -162,16 +162,12 @@ def _cmd_study(args: argparse.Namespace) -> int:
             scale.append((key.strip(), float(c)))
         except ValueError:
             raise CLIError(f"--scale {text!r}: expected KEY=number") from None
+    from diffuse_fsi.study import eps_overrides, format_table, run_study
+
     try:  # every case of the study is validated before the first is run
-        cases = [
-            load_builtin_or_file(args.case, list(args.set) + [f"physics.eps={e!r}"] + [f"{k}={c * e!r}" for k, c in scale],
-                                 args.preset)
-            for e in eps_values
-        ]  # fmt: skip
+        cases = [load_builtin_or_file(args.case, eps_overrides(e, scale, args.set), args.preset) for e in eps_values]
     except ConfigError as exc:
         raise CLIError(str(exc)) from None
-    from diffuse_fsi.study import format_table, run_study
-
     out = Path(args.out) if args.out else Path("results") / f"{cases[0].case.name}-eps-study"
     table = run_study(args.case, eps_values, out, scale=scale, overrides=args.set, preset=args.preset,
                       end_time=args.end_time, quiet=args.quiet)  # fmt: skip
@@ -192,31 +188,6 @@ def _cmd_plot(args: argparse.Namespace) -> int:
     return 0
 
 
-def _mms_overrides(case: object, overrides: Sequence[str]) -> object:
-    """Apply ``stabilisation.k=v`` / ``subiterations.k=v`` to a manufactured case."""
-    import dataclasses
-
-    from diffuse_fsi.config import ConfigError, parse_override
-
-    sections = {"stabilisation": "stabilisation", "subiterations": "control"}
-    changes: dict[str, dict[str, object]] = {}
-    for text in overrides:
-        try:
-            path, value = parse_override(text)
-        except ConfigError as exc:
-            raise CLIError(str(exc)) from None
-        if len(path) != 2 or path[0] not in sections:
-            raise CLIError(f"--set {text}: only stabilisation.KEY or subiterations.KEY apply to convergence")
-        target = getattr(case, sections[path[0]])
-        if path[1] not in {f.name for f in dataclasses.fields(target)}:
-            raise CLIError(f"--set {text}: unknown key {path[1]!r} in {path[0]}")
-        changes.setdefault(path[0], {})[path[1]] = value
-    for section, kv in changes.items():
-        attr = sections[section]
-        case = dataclasses.replace(case, **{attr: dataclasses.replace(getattr(case, attr), **kv)})  # type: ignore[arg-type]
-    return case
-
-
 def _cmd_convergence(args: argparse.Namespace) -> int:
     from mpi4py import MPI
 
@@ -225,7 +196,13 @@ def _cmd_convergence(args: argparse.Namespace) -> int:
     if args.case not in MMS_CASES:
         raise CLIError(f"unknown case {args.case!r}; built-in manufactured cases: {', '.join(MMS_CASES)}")
     levels = _parse_levels(args.levels)
-    case = _mms_overrides(MMS_CASES[args.case], args.set)
+    from diffuse_fsi.config import ConfigError
+    from diffuse_fsi.mms import with_overrides
+
+    try:
+        case = with_overrides(MMS_CASES[args.case], args.set)
+    except ConfigError as exc:
+        raise CLIError(str(exc)) from None
     out = Path(args.out) if args.out else Path("results") / case.name
 
     from diffuse_fsi.convergence import format_table, study, write_outputs

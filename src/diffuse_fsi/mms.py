@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
-from typing import Any, Iterator
+from typing import Any, Iterator, Sequence
 
 import dolfinx.fem as fem
 import numpy as np
@@ -114,6 +114,30 @@ class LevelResult:
             "e_phi": self.e_phi,
             "subiterations_mean": self.subiterations_mean,
         }
+
+
+def with_overrides(case: MMSCase, overrides: Sequence[str]) -> MMSCase:
+    """``case`` with ``stabilisation.KEY=VALUE`` / ``subiterations.KEY=VALUE`` applied
+    (the ``--set`` of ``diffuse-fsi convergence``); bad keys raise ConfigError, bad
+    values ParameterError."""
+    import dataclasses
+
+    from diffuse_fsi.config import ConfigError, parse_override
+
+    sections = {"stabilisation": "stabilisation", "subiterations": "control"}
+    changes: dict[str, dict[str, Any]] = {}
+    for text in overrides:
+        path, value = parse_override(text)
+        if len(path) != 2 or path[0] not in sections:
+            raise ConfigError(f"--set {text}: only stabilisation.KEY or subiterations.KEY apply to convergence")
+        target = getattr(case, sections[path[0]])
+        if path[1] not in {f.name for f in dataclasses.fields(target)}:
+            raise ConfigError(f"--set {text}: unknown key {path[1]!r} in {path[0]}")
+        changes.setdefault(path[0], {})[path[1]] = value
+    for section, kv in changes.items():
+        attr = sections[section]
+        case = dataclasses.replace(case, **{attr: dataclasses.replace(getattr(case, attr), **kv)})
+    return case
 
 
 def build_problem(

@@ -59,6 +59,11 @@ def contact_metrics(rows: Sequence[dict[str, Any]], h_contact: float) -> dict[st
     }
 
 
+def eps_overrides(eps: float, scale: Sequence[tuple[str, float]], overrides: Sequence[str] = ()) -> list[str]:
+    """The ``--set`` list of one member of the study: ``physics.eps = ε`` and ``KEY = c·ε``."""
+    return list(overrides) + [f"physics.eps={eps!r}"] + [f"{k}={c * eps!r}" for k, c in scale]
+
+
 def _read(path: Path) -> list[dict[str, str]]:
     with open(path, newline="") as fh:
         return list(csv.DictReader(fh))
@@ -87,14 +92,13 @@ def run_study(
     out = Path(out)
     table = []
     for eps in eps_values:
-        sets = list(overrides) + [f"physics.eps={eps!r}"] + [f"{k}={c * eps!r}" for k, c in scale]
-        case = load_builtin_or_file(case_name, sets, preset)
+        case = load_builtin_or_file(case_name, eps_overrides(eps, scale, overrides), preset)
         rdir = out / f"eps_{eps:g}"
         t_target = case.time.end if end_time is None else end_time
         status = "finished"
         series = rdir / "timeseries.csv"
-        done = series.exists() and _read(series) and float(_read(series)[-1]["t"]) >= t_target - 1e-9 * case.time.dt
-        if not done:
+        previous = _read(series) if series.exists() else []
+        if not (previous and float(previous[-1]["t"]) >= t_target - 1e-9 * case.time.dt):
             restart = (rdir / "checkpoint").exists() and series.exists()
             try:
                 run(case, rdir, restart=restart, end_time=end_time, quiet=quiet, comm=comm)
