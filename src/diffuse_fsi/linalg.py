@@ -89,16 +89,15 @@ class LinearSolver:
             ns.normalize()
             self.nullspace = PETSc.NullSpace().create(vectors=[ns], comm=comm)
             self.A.setNullSpace(self.nullspace)
-        if nullspace_dofs is not None and self.direct:
-            first = comm.allgather(int(owned[0]) + self.A.getOwnershipRange()[0] if owned.size else -1)
-            pin_rank = next(r for r, g in enumerate(first) if g >= 0)
-            self._pin = [first[pin_rank]] if comm.rank == pin_rank else []
-            # the pressure block has no diagonal entries: the pinned one is added to
-            # the pattern of A as an explicit zero at the first assembly, and P is a
-            # same-pattern copy (inserting into an assembled-empty matrix instead
-            # costs a reallocation per row: 500 s at 1e5 unknowns)
-            self.A.setOption(PETSc.Mat.Option.NEW_NONZERO_ALLOCATION_ERR, False)
-        if nullspace_dofs is not None:
+            if self.direct:
+                first = comm.allgather(int(owned[0]) + self.A.getOwnershipRange()[0] if owned.size else -1)
+                pin_rank = next(r for r, g in enumerate(first) if g >= 0)
+                self._pin = [first[pin_rank]] if comm.rank == pin_rank else []
+                # the pressure block has no diagonal entries: the pinned one is added to
+                # the pattern of A as an explicit zero at the first assembly, and P is a
+                # same-pattern copy (inserting into an assembled-empty matrix instead
+                # costs a reallocation per row: 500 s at 1e5 unknowns)
+                self.A.setOption(PETSc.Mat.Option.NEW_NONZERO_ALLOCATION_ERR, False)
             options.update({"ksp_type": "gmres", "ksp_rtol": 1e-13, "ksp_atol": 1e-50, "ksp_max_it": 50})
         options.update(petsc_options or {})
         if not self.direct and "pc_factor_mat_solver_type" not in (petsc_options or {}):

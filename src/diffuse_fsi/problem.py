@@ -235,6 +235,7 @@ class FSIProblem:
         self.mass_target: float | None = None
         self.increment_floor = SubIterationControl().increment_floor
         self._build_forms(forcing_quadrature_degree)
+        self._build_relaxation()
         self._build_diagnostics()
         if initial is not None:
             self.set_initial(initial)
@@ -564,26 +565,23 @@ class FSIProblem:
         return out
 
     # --- Aitken relaxation (scheme.RelaxableProblem) -----------------------
-    def _relax_blocks(self) -> list[tuple[dict[str, fem.Function], np.ndarray]]:
-        """(levels, owned dof indices) of the relaxed unknowns: φ and m, B, v (not p,
-        which is not an input of the sweep)."""
-        if not hasattr(self, "_relax_cache"):
+    def _build_relaxation(self) -> None:
+        """(levels, owned dof indices) of the unknowns Aitken relaxes: φ and m, B, v
+        (not p, which is not an input of the sweep)."""
 
-            def owned(V: fem.FunctionSpace) -> int:
-                return V.dofmap.index_map.size_local * V.dofmap.index_map_bs
+        def owned(V: fem.FunctionSpace) -> int:
+            return V.dofmap.index_map.size_local * V.dofmap.index_map_bs
 
-            blocks = [(self.ch, np.arange(owned(self.W_ch)))]
-            if self.B_solver is not None:
-                blocks.append((self.B, np.arange(owned(self.V_B))))
-            n_ns = owned(self.W_ns)
-            blocks.append((self.ns, np.sort(self.map_v[self.map_v < n_ns])))
-            self._relax_cache = blocks
-        return self._relax_cache
+        self._relax_blocks = [(self.ch, np.arange(owned(self.W_ch)))]
+        if self.B_solver is not None:
+            self._relax_blocks.append((self.B, np.arange(owned(self.V_B))))
+        n_ns = owned(self.W_ns)
+        self._relax_blocks.append((self.ns, np.sort(self.map_v[self.map_v < n_ns])))
 
     def sweep_residual(self) -> np.ndarray:
         """r = z̃_{κ+1} − z_κ on owned dofs, each field scaled by 1/‖z̃_{κ+1}‖ (ℓ²)."""
         parts = []
-        for levels, idx in self._relax_blocks():
+        for levels, idx in self._relax_blocks:
             new = levels["new"].x.array[idx]
             norm = np.sqrt(self.comm.allreduce(float(new @ new), op=MPI.SUM))
             parts.append((new - levels["prev"].x.array[idx]) / max(norm, self.increment_floor))
@@ -594,7 +592,7 @@ class FSIProblem:
 
     def relax(self, omega: float) -> None:
         """z_{κ+1} ← z_κ + ω (z̃_{κ+1} − z_κ) for φ, m, B and v (ghosts updated)."""
-        for levels, idx in self._relax_blocks():
+        for levels, idx in self._relax_blocks:
             new, prev = levels["new"].x.array, levels["prev"].x.array
             new[idx] = prev[idx] + omega * (new[idx] - prev[idx])
         for levels in (self.ch, self.B, self.ns):
