@@ -233,6 +233,9 @@ class FSIProblem:
 
         self.mass_correction = mass_correction
         self.mass_target: float | None = None
+        #: the interface points this mesh was refined around (diffuse_fsi.remesh;
+        #: None for the case's own mesh), kept in checkpoints to rebuild it
+        self.mesh_points: np.ndarray | None = None
         self.increment_floor = SubIterationControl().increment_floor
         self._build_forms(forcing_quadrature_degree)
         self._build_relaxation()

@@ -92,7 +92,7 @@ class Checkpoint:
                 arrays[f"{group}_{key}"] = levels[key].x.array
         meta = {"step": step, "t": t, "dt_prev": problem.dt_prev, "mass_target": problem.mass_target,
                 "next_dt": controller[0], "easy_steps": controller[1]}  # fmt: skip
-        points = getattr(problem, "mesh_points", None)
+        points = problem.mesh_points
         if points is not None and self.comm.rank == 0:
             # the interface points the current mesh was built from (diffuse_fsi.remesh)
             tmp_p = self.dir / "mesh_points.tmp.npy"
