@@ -11,6 +11,15 @@ slightly. With the falling-ball viscosity ratio μ_S/μ_F = 4e5 an overshoot of
 φ gives a *negative* viscosity. SPEC §6.3: the coefficients are evaluated at φ
 clipped to [−1, 1] (switchable), so that no material coefficient changes sign.
 
+``fraction = "smoothstep"`` (an option, not the paper) replaces the fluid
+fraction (1+φ)/2 in μ, G and α by h(φ) = (2 + 3φ − φ³)/4, which has h' = 0 at
+φ = ±1. Same values at ±1 and 0, same sharp-interface limit; but a small
+deviation δ of φ from 1 in the fluid-side tail of the profile changes the
+structure fraction by 3δ²/4 instead of δ/2. With μ_S/μ_F = 4e5 the linear law
+makes μ > 2μ_F up to ≈ 9ε into the fluid (SPEC §7.4), and a tail wiggle of
+φ of 1e-3 changes μ there by a factor of 400; the smoothstep halo ends at ≈ 5ε.
+ρ stays linear in φ (the (M∇m·∇)v term of (m1) relies on it).
+
 The functions here take and return UFL expressions; the parameters are UFL
 constants (``dolfinx.fem.Constant``) so that the compiled kernels do not depend
 on their values and are reused across cases and refinement levels.
@@ -76,17 +85,26 @@ class MaterialLaws:
     mobility_kind: str = "constant"
     clip_phi: bool = True
     viscosity_interpolation: str = "linear"
+    fraction: str = "linear"
 
     def _phi(self, phi: Any) -> Any:
         return clip(phi) if self.clip_phi else phi
 
-    def _interp(self, phi: Any, fluid: Any, solid: Any) -> Any:
+    def _fluid(self, phi: Any) -> Any:
+        """The fluid fraction used by μ, G, α: (1+φ)/2 or the smoothstep h(φ)."""
         p = self._phi(phi)
-        return fluid * fluid_fraction(p) + solid * solid_fraction(p)
+        if self.fraction == "smoothstep":
+            return 0.25 * (2.0 + 3.0 * p - p**3)
+        return fluid_fraction(p)
+
+    def _interp(self, phi: Any, fluid: Any, solid: Any) -> Any:
+        f = self._fluid(phi)
+        return fluid * f + solid * (1.0 - f)
 
     def rho(self, phi: Any) -> Any:
-        """Density ρ(φ) [g/cm³ in CGS]."""
-        return self._interp(phi, self.rho_F, self.rho_S)
+        """Density ρ(φ) [g/cm³ in CGS], always linear in φ."""
+        p = self._phi(phi)
+        return self.rho_F * fluid_fraction(p) + self.rho_S * solid_fraction(p)
 
     def mu(self, phi: Any) -> Any:
         """Dynamic viscosity μ(φ) [poise]: linear in φ (the paper), or harmonic,
@@ -94,8 +112,8 @@ class MaterialLaws:
         limit; at a viscosity ratio of 4e5 the linear law leaves μ > μ_F up to
         ≈ 9ε into the fluid (SPEC §7.4), the harmonic one does not."""
         if self.viscosity_interpolation == "harmonic":
-            p = self._phi(phi)
-            return 1.0 / (fluid_fraction(p) / self.mu_F + solid_fraction(p) / self.mu_S)
+            f = self._fluid(phi)
+            return 1.0 / (f / self.mu_F + (1.0 - f) / self.mu_S)
         return self._interp(phi, self.mu_F, self.mu_S)
 
     def G(self, phi: Any) -> Any:
@@ -108,7 +126,7 @@ class MaterialLaws:
 
     def alpha(self, phi: Any) -> Any:
         """Relaxation coefficient α(φ) = α_F (1+φ)/2 [dyne/(cm² s)]."""
-        return self.alpha_F * fluid_fraction(self._phi(phi))
+        return self.alpha_F * self._fluid(phi)
 
     def M(self, phi: Any) -> Any:
         """Mobility M(φ)."""

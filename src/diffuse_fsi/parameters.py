@@ -64,9 +64,16 @@ class Physics:
     clip_phi: bool = True
     #: "linear" (the paper) or "harmonic" μ(φ); see MaterialLaws.mu
     viscosity_interpolation: str = "linear"
+    #: phase fraction in μ, G, α: "linear" (1+φ)/2 (the paper) or "smoothstep"
+    #: (2 + 3φ − φ³)/4 (flat at φ = ±1); see MaterialLaws. ρ stays linear.
+    fraction: str = "linear"
 
     def __post_init__(self) -> None:
         _check_finite(self)
+        if self.fraction not in ("linear", "smoothstep"):
+            raise ParameterError(f"fraction must be 'linear' or 'smoothstep', got {self.fraction!r}")
+        if self.fraction == "smoothstep" and self.trace_term:
+            raise ParameterError("trace_term (½ G'(φ) tr B) is implemented for fraction = 'linear' only")
         if self.viscosity_interpolation not in ("linear", "harmonic"):
             raise ParameterError(
                 f"viscosity_interpolation must be 'linear' or 'harmonic', got {self.viscosity_interpolation!r}"
@@ -148,19 +155,36 @@ class Stabilisation:
     (0: 2·degree_v for Navier–Stokes, degree_B + degree_v for B); their
     coefficients are not polynomials and UFL's degree estimate makes assembly
     about ten times dearer.
+    ``supg_phi``: streamline upwinding of the φ transport (m3), test function
+    κ + τ_φ (v_κ·∇)κ on the strong residual, τ_φ = c ((2/(Δt/2))² + (2|v_κ|/h)²)^(−1/2)
+    (mass-conservative: a constant κ does not see it).
+    ``B_extrapolation``: how B^{n+1} follows from the converged half step (ex2).
+    "linear" is the paper's 2B^{n+1/2} − Bⁿ, i.e. Crank–Nicolson for B. Its
+    amplification of the relaxation α(φ)(B − I) is (1 − z)/(1 + z) with
+    z = α(φ)(Δt/2)/G(φ), which tends to −1 where G(φ) → 0: on the fluid side of the
+    interface (G_F = 0) any B − I flips sign every step without decaying, B loses
+    positive definiteness, and G(φ)(B − I) in the interface tail drives spurious
+    velocities (the Example 2 breakdown before contact, SPEC §7.2). "damped" uses
+    B^{n+1} = B^{n+1/2} + w (B^{n+1/2} − Bⁿ), w = (1 + z)/(1 + z + z²), nodally:
+    amplification 1/((1 + z)(1 + z + z²)) ∈ (0, 1], = e^{−2z} + O(z³) (second
+    order), L-stable (→ 0 in the fluid), w = 1 where α = 0 (the solid: unchanged).
     """
 
     supg_B: float = 0.0
     supg_B_tau: str = "transient"
+    supg_phi: float = 0.0
     supg_ns: float = 0.0
     supg_ns_tau: str = "transient"
     grad_div: float = 0.0
     elastic_jacobian: float = 0.0
     quadrature_degree: int = 0
+    B_extrapolation: str = "linear"
 
     def __post_init__(self) -> None:
+        if self.B_extrapolation not in ("linear", "damped"):
+            raise ParameterError(f"B_extrapolation must be 'linear' or 'damped', got {self.B_extrapolation!r}")
         _check_finite(self)
-        _check_nonneg(self, "supg_B", "supg_ns", "grad_div", "elastic_jacobian", "quadrature_degree")
+        _check_nonneg(self, "supg_B", "supg_phi", "supg_ns", "grad_div", "elastic_jacobian", "quadrature_degree")
         if self.supg_ns_tau not in ("transient", "steady"):
             raise ParameterError(f"supg_ns_tau must be 'transient' or 'steady', got {self.supg_ns_tau!r}")
         if self.supg_B_tau not in ("transient", "streamline"):
@@ -170,7 +194,9 @@ class Stabilisation:
 
     @property
     def active(self) -> bool:
-        return self.supg_B > 0 or self.supg_ns > 0 or self.grad_div > 0 or self.elastic_jacobian > 0
+        return (
+            self.supg_B > 0 or self.supg_phi > 0 or self.supg_ns > 0 or self.grad_div > 0 or self.elastic_jacobian > 0
+        )
 
 
 @dataclass(frozen=True)

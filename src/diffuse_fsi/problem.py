@@ -34,6 +34,7 @@ from diffuse_fsi.forms import (
 )
 from diffuse_fsi.linalg import LinearSolver
 from diffuse_fsi.materials import MaterialLaws
+from diffuse_fsi.forms.cahn_hilliard import phase_strong_residual
 from diffuse_fsi.forms.elastic_tensor import elastic_tensor_strong_residual
 from diffuse_fsi.forms.navier_stokes import momentum_strong_residual
 from diffuse_fsi.parameters import (
@@ -176,6 +177,7 @@ class FSIProblem:
             mobility_kind=p.mobility_kind,
             clip_phi=p.clip_phi,
             viscosity_interpolation=p.viscosity_interpolation,
+            fraction=p.fraction,
         )
         self.gamma = const(p.gamma)
         self.eps = const(p.eps)
@@ -277,15 +279,26 @@ class FSIProblem:
         q_B = stab.quadrature_degree or qd.degree_B + qd.degree_v
         dx_ns = ufl.dx(domain=self.mesh, metadata={"quadrature_degree": q_ns})
         dx_B = ufl.dx(domain=self.mesh, metadata={"quadrature_degree": q_B})
+        q_ch = stab.quadrature_degree or qd.degree_phi + qd.degree_v
+        dx_ch = ufl.dx(domain=self.mesh, metadata={"quadrature_degree": q_ch})
 
         # --- Cahn–Hilliard (m3)–(m4) ---------------------------------------
         phi, m = ufl.TrialFunctions(self.W_ch)
         psi, kappa = ufl.TestFunctions(self.W_ch)
+        tau_phi, source_phi = None, None
+        if stab.supg_phi > 0:
+            tau_phi = stab.supg_phi * ((2.0 / hdt) ** 2 + (2.0 * speed / h) ** 2) ** -0.5
+            if exact is not None:
+                source_phi = phase_strong_residual(
+                    exact["phi"], exact["m"], phi_t=exact["phi_t"], v=exact["v"], phi_lagged=exact["phi"],
+                    materials=mat,
+                )  # fmt: skip
         F = cahn_hilliard_residual(
             phi, m, psi, kappa,
             phi_t=(phi - phi_n) / hdt, v=v_k, phi_lagged=phi_k, materials=mat,
             gamma=self.gamma, eps=self.eps,
             B_lagged=B_k if (trace_term and self.physics.elastic) else None, dx=dx,
+            supg_tau=tau_phi, source=source_phi, dx_stab=dx_ch,
         )  # fmt: skip
         L_step = None
         if exact is not None:
@@ -330,8 +343,21 @@ class FSIProblem:
                 "elastic_tensor", ufl.lhs(F), ufl.rhs(F), self.B["new"], [],
                 L_step=L_step, petsc_options=self._opts("elastic_tensor"), timer=self.timer,
             )  # fmt: skip
+            self._B_damping: tuple[fem.Function, fem.Expression, np.ndarray] | None = None
+            if stab.B_extrapolation == "damped":
+                # nodal weight w(z) of the damped extrapolation (Stabilisation.B_extrapolation)
+                V_w, to_B = self.B["new"].function_space.sub(0).collapse()
+                g = mat.G(phi_new)
+                a = mat.alpha(phi_new) * hdt
+                tiny = 1e-30  # w = 1 where G = α = 0 (no relaxation to damp)
+                w_expr = (g * g + g * a + tiny) / (g * g + g * a + a * a + tiny)
+                w_fun = fem.Function(V_w)
+                bs = self.B["new"].function_space.dofmap.index_map_bs
+                node = np.asarray(to_B) // bs  # the B node of each scalar dof
+                self._B_damping = (w_fun, fem.Expression(w_expr, V_w.element.interpolation_points), node)
         else:
             self.B_solver = None
+            self._B_damping = None
             for f in self.B.values():
                 self._interpolate(f, ufl.Identity(self.dim))
 
@@ -617,14 +643,28 @@ class FSIProblem:
             # p^{n+1/2} (the extrapolation 2p^{n+1/2} − p^n oscillates undamped)
             ns_np1 = ns["new"].x.array.copy()
             ns_np1[self.map_v] = self.v_np1.x.array
-            # (ex2) B^{n+1} = 2 B^{n+1/2} − B^n
-            B_np1 = 2.0 * B["new"].x.array - B["n"].x.array
+            # (ex2) B^{n+1} = 2 B^{n+1/2} − B^n, or damped where the relaxation is stiff
+            B_np1 = self._extrapolate_B()
             for levels, new in ((ch, ch_np1), (B, B_np1), (ns, ns_np1)):
                 levels["nm1"].x.array[:] = levels["n"].x.array
                 levels["n"].x.array[:] = new
         if self.mass_correction:
             self.correct_mass()
         self.dt_prev = self._dt
+
+    def _extrapolate_B(self) -> np.ndarray:
+        """B^{n+1} = B^{n+1/2} + w (B^{n+1/2} − Bⁿ): w ≡ 1 (eq. ex2, Crank–Nicolson) or,
+        with ``B_extrapolation = "damped"``, w = (1 + z)/(1 + z + z²) at each node,
+        z = α(φ^{n+1/2}) (Δt/2) / G(φ^{n+1/2}) (see Stabilisation)."""
+        half, old = self.B["new"].x.array, self.B["n"].x.array
+        if self._B_damping is None:
+            return 2.0 * half - old
+        w_fun, w_expr, node = self._B_damping
+        w_fun.interpolate(w_expr)
+        w = np.empty(len(half) // self.B["new"].function_space.dofmap.index_map_bs)
+        w[node] = w_fun.x.array
+        bs = len(half) // len(w)
+        return half + np.repeat(w, bs) * (half - old)
 
     def correct_mass(self, key: str = "n") -> float:
         """Restore ∫φⁿ to its initial value (SPEC §6.7): φⁿ += c·w with the

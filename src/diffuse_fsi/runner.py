@@ -290,6 +290,7 @@ def run(
                 row["mass_drift_rel"] = (row["mass"] - mass0) / abs(mass0) if mass0 else row["mass"] - mass0
                 row["cells"] = problem.mesh.topology.index_map(problem.mesh.topology.dim).size_global
                 row["max_speed"] = _max_speed(problem)
+                row["max_trB"] = _max_trace_B(problem)
                 if info.cuts and root:
                     # every cut is logged (and is in the dt/cuts columns of timeseries.csv)
                     msg = f"step {info.step}: dt cut {info.cuts} time(s) to {info.dt:.4g} at t = {info.t - info.dt:.6g}"
@@ -385,6 +386,16 @@ def _max_speed(problem: Any) -> float:
     mean velocity notices)."""
     v = problem.ns["n"].x.array[problem.map_v].reshape(-1, problem.dim)
     local = float(np.sqrt((v * v).sum(axis=1)).max(initial=0.0))
+    return float(problem.comm.allreduce(local, op=MPI.MAX))
+
+
+def _max_trace_B(problem: Any) -> float:
+    """max tr Bⁿ over the B nodes (tr I = d; growth in the fluid-side tail of the
+    interface, where G(φ) is small but not zero, is the high-Weissenberg signature)."""
+    B = problem.B["n"].x.array.reshape(-1, problem.B["n"].function_space.dofmap.index_map_bs)
+    d = problem.dim
+    diag = [i * (d + 1) - i * (i + 1) // 2 for i in range(d)]  # symmetric storage: row-major upper triangle
+    local = float(B[:, diag].sum(axis=1).max(initial=-np.inf)) if B.size else -np.inf
     return float(problem.comm.allreduce(local, op=MPI.MAX))
 
 

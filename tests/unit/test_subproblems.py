@@ -21,6 +21,7 @@ error left is the one of the time discretisation, or none at all:
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 from mpi4py import MPI  # noqa: I001  (must precede dolfinx)
 
@@ -149,7 +150,9 @@ def sym(b: np.ndarray) -> list[list[float]]:
     return [[b[0], b[1]], [b[1], b[2]]]
 
 
-def run_uniform_B(phi0: float, shear: float, dt: float, t_end: float, physics: Physics):
+def run_uniform_B(
+    phi0: float, shear: float, dt: float, t_end: float, physics: Physics, stabilisation: Stabilisation = Stabilisation()
+):
     """Uniform φ ≡ phi0, Couette flow v = (shear·y, 0) prescribed on ∂Ω (v = 0 for
     shear = 0), uniform B^0: the discrete B stays uniform and solves the ODE."""
     msh = dmesh.create_unit_square(COMM, 4, 4)
@@ -166,6 +169,7 @@ def run_uniform_B(phi0: float, shear: float, dt: float, t_end: float, physics: P
             v=v_flow if shear else None,
             B=lambda x: constant(msh, sym(B0)),
         ),
+        stabilisation=stabilisation,
     )
     # v ≡ 0 (shear = 0) is round-off noise: keep it out of the stopping rule
     driven = problem if shear else Restricted(problem, increments=("phi", "B"))
@@ -216,6 +220,48 @@ def test_B_relaxes_to_identity_at_rate_alpha_over_G(phi0, lam):
     rate = math.log2(errors[0] / errors[1])
     assert errors[0] < {1.0: 6e-3, 0.0: 4.2e-4}[phi0]
     assert 1.8 <= rate <= 2.2
+
+
+@pytest.mark.parametrize(
+    "phi0, G_F, lam",
+    [
+        (1.0, 1.0, 2.0),  # fluid, λΔt/2 = 0.25 and 0.125: not stiff
+        (1.0, 1e-6, 2.0e6),  # fluid with G(φ) ≈ 0 (G_F = 0 in Example 2): λΔt/2 ~ 1e5
+        (-1.0, 1.0, 0.0),  # structure: α = 0, nothing to damp
+    ],
+)
+def test_damped_B_extrapolation_is_L_stable_and_second_order(phi0, G_F, lam):
+    """``B_extrapolation = "damped"``: per step E ← E / ((1 + z)(1 + z + z²)),
+    z = λΔt/2, λ = α(φ)/G(φ), to round-off. Where the relaxation is stiff the
+    paper's extrapolation (Crank–Nicolson) keeps |E| and flips its sign every step;
+    the damped one removes E. Not stiff: still second order. In the structure
+    (α = 0) both are the same map."""
+    phys = replace(PHYS_B, G_F=G_F)
+    damped = Stabilisation(B_extrapolation="damped")
+    E0 = B0 - np.array([1.0, 0.0, 1.0])
+    errors = []
+    for dt in (0.25, 0.125):
+        t_end = 1.0 if lam < 1e3 else 2 * dt
+        problem, infos, msh, _ = run_uniform_B(phi0, 0.0, dt, t_end, phys, damped)
+        assert [i.status for i in infos] == [CONVERGED] * round(t_end / dt)
+        z = 0.5 * lam * dt
+        b_damped = np.array([1.0, 0.0, 1.0]) + E0 * (1.0 / ((1.0 + z) * (1.0 + z + z * z))) ** len(infos)
+        assert l2(problem.level("B") - constant(msh, sym(b_damped))) < 1e-12
+        if lam >= 1e3:
+            # the paper's map: E^{n+1} ≈ −E^n, undamped
+            linear, _, msh_lin, _ = run_uniform_B(phi0, 0.0, dt, dt, phys)
+            flipped = linear.level("B") - constant(msh_lin, sym(np.array([1.0, 0.0, 1.0]) - E0))
+            assert l2(flipped) < 1e-4 * np.linalg.norm(E0)
+            assert l2(problem.level("B") - constant(msh, sym(np.array([1.0, 0.0, 1.0])))) < 1e-12
+            return
+        b_ex = np.array([1.0, 0.0, 1.0]) + E0 * math.exp(-lam * t_end)
+        errors.append(l2(problem.level("B") - constant(msh, sym(b_ex))) / np.linalg.norm(sym(E0)))
+    if lam == 0.0:
+        assert max(errors) < 1e-12
+        return
+    # measured: 2.69e-3, 6.95e-4, rate 1.95 (Crank–Nicolson: 5.74e-3, 1.42e-3, rate 2.02)
+    rate = math.log2(errors[0] / errors[1])
+    assert 1.8 <= rate <= 2.2, errors
 
 
 def test_B_upper_convected_derivative_in_shear_flow():

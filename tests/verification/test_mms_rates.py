@@ -73,7 +73,9 @@ from diffuse_fsi.parameters import Stabilisation, SubIterationControl  # noqa: E
 
 # the streamline τ_B (h/(2|v|)) is the large one here: the transient τ_B, τ_M and
 # grad–div are O(Δt), O(h²/ν) and O(h|v|/μ) small in this viscous regime
-STABILISED = Stabilisation(supg_B=1.0, supg_B_tau="streamline", supg_ns=1.0, grad_div=0.5, elastic_jacobian=1.0)
+STABILISED = Stabilisation(
+    supg_B=1.0, supg_B_tau="streamline", supg_phi=1.0, supg_ns=1.0, grad_div=0.5, elastic_jacobian=1.0
+)
 
 
 @pytest.fixture(scope="module")
@@ -87,8 +89,8 @@ def stabilised_results():
 
 @pytest.mark.parametrize("name", sorted(MMS_CASES))
 def test_stabilised_scheme_keeps_second_order(serial_results, stabilised_results, name):
-    """SUPG of B and of the momentum equation, grad–div and the elastic Jacobian
-    vanish on the exact solution: the rates stay second order (measured 1.99–2.02
+    """SUPG of B, of φ and of the momentum equation, grad–div and the elastic
+    Jacobian vanish on the exact solution: the rates stay second order (measured 1.99–2.02
     on levels 1–2) and the level-2 errors stay within 5 % of the plain scheme's
     (measured: within 3.6e-4 relative; this flow is viscous-dominated, so every
     term is small); Aitken relaxation converges every step."""
@@ -100,3 +102,19 @@ def test_stabilised_scheme_keeps_second_order(serial_results, stabilised_results
         assert abs(stab - plain) <= 0.05 * plain, f"{name} {key}: {stab} vs {plain}"
     for r in stabilised_results[name]:
         assert r.statuses == {"converged": r.steps}, r.statuses
+
+
+@pytest.mark.parametrize("name", sorted(MMS_CASES))
+def test_damped_B_extrapolation_keeps_second_order(serial_results, name):
+    """``B_extrapolation = "damped"`` changes B^{n+1} by O(z²) (z = α Δt/(2G)), except
+    where G(φ) → 0 (Case 2 has G_F = 0), where it is the L-stable limit. Measured
+    rates on levels 1–2: case 1 2.00 (e_B), case 2 1.96 (e_B); level-2 e_B against
+    the paper's extrapolation: case 1 −0.3 %, case 2 +32 % (the fluid part of Case 2,
+    G = 0, is where B^{n+1} is no longer the Crank–Nicolson value)."""
+    case = replace(MMS_CASES[name], stabilisation=Stabilisation(B_extrapolation="damped"))
+    results = [run_level(case, lv, MPI.COMM_SELF) for lv in LEVELS]
+    for key in KEYS:
+        rates = observed_rates(results, key)
+        assert 1.8 <= rates[-1] <= 2.3, f"{name} {key}: rates {rates}"
+    plain = getattr(serial_results[name][2], "e_v")
+    assert abs(results[2].e_v - plain) <= 0.05 * plain

@@ -13,6 +13,13 @@ with D_t φ = φ_t + v_κ·∇φ, the time derivative φ_t given by the caller (
 half step (φ − φⁿ)/(Δt/2)), W'_lin(φ_κ, φ) = φ φ_κ² − φ, and the bracket the
 optional trace term (SPEC §6.2, off by default).
 
+Streamline stabilisation of (m3) (optional, issue 5): the strong residual
+R(φ, m) = φ_t + v_κ·∇φ − ∇·(M(φ_κ)∇m) − f_φ is also tested with τ_φ (v_κ·∇)κ.
+It vanishes on the exact solution (consistent), and a constant κ does not see it,
+so the discrete mass balance of (m3) is unchanged. At the falling-ball Péclet
+number (|v| h / (M γ/ε) ≈ 100) Galerkin advection of the tanh profile leaves
+over- and undershoots of φ ahead of and behind the body.
+
 SPEC §6.7: because (m3) is tested in the m-space and (m4) in the φ-space, a
 Dirichlet condition on φ (no-wetting, φ = 1) replaces rows of (m4) and leaves
 the mass balance of (m3) intact.
@@ -41,6 +48,9 @@ def cahn_hilliard_residual(
     eps: Any,
     B_lagged: Any | None = None,
     dx: ufl.Measure = ufl.dx,
+    supg_tau: Any | None = None,
+    source: Any | None = None,
+    dx_stab: ufl.Measure | None = None,
 ) -> ufl.Form:
     """Residual of (m3)–(m4), linear in (φ, m).
 
@@ -55,6 +65,9 @@ def cahn_hilliard_residual(
         gamma, eps: γ (scaled surface tension) and ε (interface width).
         B_lagged: B_κ for the optional ½ G'(φ) tr B term; ``None`` omits it.
         dx: the cell measure (a quadrature degree may be attached).
+        supg_tau: τ_φ of the streamline term on (m3) (``None``: none).
+        source: the strong right-hand side f_φ of (m3) in the streamline term.
+        dx_stab: the measure of the streamline term (default ``dx``).
     """
     # (m3): D_t φ = ∇·(M ∇m), tested with κ; the flux term is integrated by
     # parts with M ∇m·n = 0 on ∂Ω (m8).
@@ -67,4 +80,15 @@ def cahn_hilliard_residual(
     F -= m * psi * dx
     if B_lagged is not None:
         F += 0.5 * materials.dG_dphi() * ufl.tr(B_lagged) * psi * dx
+    if supg_tau is not None:
+        R = phase_strong_residual(phi, m, phi_t=phi_t, v=v, phi_lagged=phi_lagged, materials=materials)
+        if source is not None:
+            R -= source
+        F += supg_tau * R * ufl.dot(v, ufl.grad(kappa)) * (dx if dx_stab is None else dx_stab)
     return F
+
+
+def phase_strong_residual(phi: Any, m: Any, *, phi_t: Any, v: Any, phi_lagged: Any, materials: MaterialLaws) -> Any:
+    """The strong form of (m3), cell-wise: φ_t + v·∇φ − ∇·(M(φ_κ) ∇m). On the
+    exact fields it is the manufactured forcing f_φ."""
+    return phi_t + ufl.dot(v, ufl.grad(phi)) - ufl.div(materials.M(phi_lagged) * ufl.grad(m))
