@@ -53,7 +53,7 @@ def build_parser() -> argparse.ArgumentParser:
     conv.add_argument("--levels", default="0,1,2,3", help="comma-separated refinement levels (default 0,1,2,3)")
     conv.add_argument("--out", default=None, help="output directory (default results/CASE)")
     conv.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                      help="override stabilisation.* or subiterations.* (e.g. stabilisation.supg_B=1), repeatable")  # fmt: skip
+                      help="override stabilisation.*, subiterations.* or physics.* (e.g. stabilisation.supg_B=1), repeatable")  # fmt: skip
     conv.add_argument("--quiet", action="store_true", help="no progress bar")
     run = sub.add_parser("run", help="run a case (a built-in name or a .toml file)")
     run.add_argument("case", nargs="?", help="built-in case name or path to a case .toml")

@@ -117,19 +117,20 @@ class LevelResult:
 
 
 def with_overrides(case: MMSCase, overrides: Sequence[str]) -> MMSCase:
-    """``case`` with ``stabilisation.KEY=VALUE`` / ``subiterations.KEY=VALUE`` applied
+    """``case`` with ``stabilisation.KEY=VALUE`` / ``subiterations.KEY=VALUE`` /
+    ``physics.KEY=VALUE`` (e.g. ``physics.fraction``; ε is set by the level) applied
     (the ``--set`` of ``diffuse-fsi convergence``); bad keys raise ConfigError, bad
     values ParameterError."""
     import dataclasses
 
     from diffuse_fsi.config import ConfigError, parse_override
 
-    sections = {"stabilisation": "stabilisation", "subiterations": "control"}
+    sections = {"stabilisation": "stabilisation", "subiterations": "control", "physics": "physics"}
     changes: dict[str, dict[str, Any]] = {}
     for text in overrides:
         path, value = parse_override(text)
         if len(path) != 2 or path[0] not in sections:
-            raise ConfigError(f"--set {text}: only stabilisation.KEY or subiterations.KEY apply to convergence")
+            raise ConfigError(f"--set {text}: only stabilisation.KEY, subiterations.KEY or physics.KEY apply to convergence")
         target = getattr(case, sections[path[0]])
         if path[1] not in {f.name for f in dataclasses.fields(target)}:
             raise ConfigError(f"--set {text}: unknown key {path[1]!r} in {path[0]}")

@@ -67,9 +67,16 @@ class Physics:
     #: phase fraction in μ, G, α: "linear" (1+φ)/2 (the paper) or "smoothstep"
     #: (2 + 3φ − φ³)/4 (flat at φ = ±1); see MaterialLaws. ρ stays linear.
     fraction: str = "linear"
+    #: φ_c in (−1, 1]: G(φ) uses the fraction of ψ = −1 + 2(φ+1)/(φ_c+1), so G = G_F
+    #: wherever φ ≥ φ_c (1: the paper); see MaterialLaws.G
+    elastic_cutoff: float = 1.0
 
     def __post_init__(self) -> None:
         _check_finite(self)
+        if not -1.0 < self.elastic_cutoff <= 1.0:
+            raise ParameterError(f"elastic_cutoff must be in (-1, 1], got {self.elastic_cutoff!r}")
+        if self.elastic_cutoff < 1.0 and self.trace_term:
+            raise ParameterError("trace_term (½ G'(φ) tr B) is implemented for elastic_cutoff = 1 only")
         if self.fraction not in ("linear", "smoothstep"):
             raise ParameterError(f"fraction must be 'linear' or 'smoothstep', got {self.fraction!r}")
         if self.fraction == "smoothstep" and self.trace_term:
@@ -158,6 +165,10 @@ class Stabilisation:
     ``supg_phi``: streamline upwinding of the φ transport (m3), test function
     κ + τ_φ (v_κ·∇)κ on the strong residual, τ_φ = c ((2/(Δt/2))² + (2|v_κ|/h)²)^(−1/2)
     (mass-conservative: a constant κ does not see it).
+    ``B_lumping``: "none"; "mass": integrate G B_t and α (B − I) of (m5) with the
+    vertex rule (mass lumping; P1 B only), so that a node where G(φ) ≈ 0 is not
+    driven by the G/(Δt/2)-weighted dynamics of its neighbours (forms.elastic_tensor);
+    "full": the upper-convected terms too (first-order-like e_B on Example 1).
     ``B_extrapolation``: how B^{n+1} follows from the converged half step (ex2).
     "linear" is the paper's 2B^{n+1/2} − Bⁿ, i.e. Crank–Nicolson for B. Its
     amplification of the relaxation α(φ)(B − I) is (1 − z)/(1 + z) with
@@ -179,8 +190,11 @@ class Stabilisation:
     elastic_jacobian: float = 0.0
     quadrature_degree: int = 0
     B_extrapolation: str = "linear"
+    B_lumping: str = "none"
 
     def __post_init__(self) -> None:
+        if self.B_lumping not in ("none", "mass", "full"):
+            raise ParameterError(f"B_lumping must be 'none', 'mass' or 'full', got {self.B_lumping!r}")
         if self.B_extrapolation not in ("linear", "damped"):
             raise ParameterError(f"B_extrapolation must be 'linear' or 'damped', got {self.B_extrapolation!r}")
         _check_finite(self)
@@ -196,6 +210,7 @@ class Stabilisation:
     def active(self) -> bool:
         return (
             self.supg_B > 0 or self.supg_phi > 0 or self.supg_ns > 0 or self.grad_div > 0 or self.elastic_jacobian > 0
+            or self.B_lumping != "none"
         )
 
 

@@ -178,6 +178,7 @@ class FSIProblem:
             clip_phi=p.clip_phi,
             viscosity_interpolation=p.viscosity_interpolation,
             fraction=p.fraction,
+            elastic_cutoff=p.elastic_cutoff,
         )
         self.gamma = const(p.gamma)
         self.eps = const(p.eps)
@@ -329,9 +330,15 @@ class FSIProblem:
                         exact["B"], B_t=exact["B_t"], v=exact["v"], phi=exact["phi"], materials=mat,
                         delta_stab=self.delta_stab,
                     )  # fmt: skip
+            dx_lumped = None
+            if stab.B_lumping != "none":
+                if qd.degree_B != 1:
+                    raise ValueError("stabilisation.B_lumping needs degree_B = 1 (the vertex rule lumps P1 only)")
+                dx_lumped = ufl.dx(domain=self.mesh, metadata={"quadrature_rule": "vertex", "quadrature_degree": 1})
             F = elastic_tensor_residual(
                 Bt, A, B_t=(Bt - B_n) / hdt, v=v_k, phi=phi_new, materials=mat,
                 delta_stab=self.delta_stab, dx=dx, supg_tau=tau_B, source=source_B, dx_stab=dx_B,
+                dx_lumped=dx_lumped, lump_transport=stab.B_lumping == "full",
             )  # fmt: skip
             L_step = None
             if exact is not None:

@@ -34,7 +34,7 @@ def names(name: str) -> str:
 def test_physics_float_fields_are_all_covered():
     assert PHYSICS_FLOATS == [
         "rho_F", "rho_S", "mu_F", "mu_S", "G_F", "G_S", "alpha_F", "gamma", "eps",
-        "mobility", "delta_stab",
+        "mobility", "delta_stab", "elastic_cutoff",
     ]  # fmt: skip
 
 
@@ -248,3 +248,18 @@ def test_viscosity_interpolation_rejections():
 def test_step_controller_rejections(kwargs):
     with pytest.raises(ParameterError, match="grow"):
         SubIterationControl(**kwargs)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match", [({"B_extrapolation": "cubic"}, "B_extrapolation"), ({"B_lumping": "row-sum"}, "B_lumping")]
+)
+def test_stabilisation_choice_rejections(kwargs, match):
+    with pytest.raises(ParameterError, match=match):
+        Stabilisation(**kwargs)
+
+
+def test_elastic_cutoff_rejections():
+    with pytest.raises(ParameterError, match="elastic_cutoff"):
+        Physics(elastic_cutoff=1.5)
+    with pytest.raises(ParameterError, match="trace_term"):
+        Physics(elastic_cutoff=0.5, trace_term=True)

@@ -591,3 +591,45 @@ def test_fluid_at_rest_converges():
     infos = list(time_steps(problem, dt=0.1, t_end=0.1))
     assert infos[-1].subiterations <= 3
     assert l2(problem.level("v")) < 1e-14
+
+
+@pytest.mark.parametrize("lumping", ["none", "mass", "full"])
+def test_B_lumping_keeps_identity_where_G_vanishes(lumping):
+    """A structure (φ = −1, x < 1/2) beside a fluid with G_F = 0 (x > 1/2), v⁰ = 0,
+    B⁰ = I + E everywhere. The exact B is B⁰ in the structure (α = 0) and I in the
+    fluid at the half step (G = 0: α(B − I) = 0). With consistent quadrature, fluid
+    nodes next to the structure see G B_t of their neighbours through the element
+    integrals, ~G/(α Δt/2) times their own relaxation: B leaves I there (measured
+    |B − I| = 0.025, 8 % of |E|, next to the structure). With ``B_lumping`` each node
+    sees its own G and α: the fluid nodes are I to round-off ("full") or to 3e-7
+    ("mass": G B_t and α(B − I) lumped only)."""
+    msh = dmesh.create_unit_square(COMM, 8, 8)
+    phys = Physics(rho_F=1.0, rho_S=1.0, mu_F=1.0, mu_S=1.0, G_F=0.0, G_S=1.0, alpha_F=1.0,
+                   gamma=0.0, eps=0.1, mobility=0.0)  # fmt: skip
+    problem = FSIProblem(
+        msh,
+        phys,
+        velocity_bcs=[VelocityDirichlet(boundary_facets(msh), None)],
+        initial=InitialData(
+            phi=lambda x: ufl.conditional(ufl.lt(x[0], 0.5 - 1e-9), -1.0, 1.0),
+            B=lambda x: constant(msh, sym(B0)),
+        ),
+        stabilisation=Stabilisation(B_lumping=lumping),
+    )
+    infos = list(time_steps(Restricted(problem, increments=("phi", "B")), dt=0.01, t_end=0.01))
+    assert [i.status for i in infos] == [CONVERGED]
+    X = problem.V_B.tabulate_dof_coordinates()[:, 0]
+    # the half-step value B^{n+1/2} (B^{n+1} = 2B^{n+1/2} − Bⁿ flips E in the fluid,
+    # see test_damped_B_extrapolation_is_L_stable_and_second_order)
+    B = problem.B["new"].x.array.reshape(len(X), -1)
+    E = np.abs(B - np.array([1.0, 0.0, 1.0]))
+    fluid = X > 0.5 + 1e-9
+    solid = X < 0.5 - 1e-9
+    if lumping != "none":
+        # "mass": the fluid nodes still see G[(v·∇)B − (∇v)B − B(∇v)ᵀ] of their
+        # neighbours, with the small v the jump drives (measured 2.9e-7)
+        assert E[fluid].max() < (1e-12 if lumping == "full" else 1e-5)
+        # the structure moves a little (the jump of G(B − I) at x = 1/2 drives a flow)
+        assert np.abs(B[solid] - B0).max() < 1e-3
+    else:
+        assert E[fluid].max() > 1e-2 * np.abs(B0 - np.array([1.0, 0.0, 1.0])).max()

@@ -15,6 +15,13 @@ R(B) = G [B_t + (v·∇)B − (∇v)B − B(∇v)ᵀ] + α (B − I) − δ_stab
 tested with τ_B (w·∇)A, w the lagged velocity. It vanishes on the exact solution
 (pass f_B as ``source`` for manufactured solutions), so the method stays consistent.
 
+Lumping (optional): G(φ) varies over orders of magnitude between neighbouring
+nodes of the interface tail (G_S = 5e5 against G_F = 0). With exact (consistent)
+quadrature a node where G ≈ 0 still sees G (B_t + …) of its neighbours through the
+element integrals, which dominate its α (B − I) by G/(α Δt/2) ~ 1e4: B leaves I in
+the fluid, oscillates and loses positive definiteness. The vertex rule (the
+trapezoidal rule, second order for P1) makes those terms nodal.
+
 SPEC §6.1: the paper writes "+ δ_stab ΔB" on the left, which taken literally is
 anti-diffusion; the intended, diffusive, term is + δ_stab (∇B, ∇A). B has natural
 (homogeneous Neumann) boundary conditions.
@@ -43,6 +50,8 @@ def elastic_tensor_residual(
     supg_velocity: Any | None = None,
     source: Any | None = None,
     dx_stab: ufl.Measure | None = None,
+    dx_lumped: ufl.Measure | None = None,
+    lump_transport: bool = False,
 ) -> ufl.Form:
     """Residual of (m5) with diffusive stabilisation, linear in B.
 
@@ -59,10 +68,20 @@ def elastic_tensor_residual(
         supg_velocity: the streamline direction w (default ``v``).
         source: the strong right-hand side f_B in the streamline term.
         dx_stab: the measure of the streamline term (default ``dx``).
+        dx_lumped: the measure of G B_t and α (B − I) (default ``dx``); a vertex
+            rule lumps them, so that each node sees G/(Δt/2) and α at itself only.
+        lump_transport: also integrate G[(v·∇)B − (∇v)B − B(∇v)ᵀ] with
+            ``dx_lumped`` (measured: e_B of Example 1 then converges at rate ≈ 1.5).
     """
     I = ufl.Identity(len(v))  # noqa: E741
-    F = materials.G(phi) * ufl.inner(upper_convected_derivative(B, B_t, v), A) * dx
-    F += materials.alpha(phi) * ufl.inner(B - I, A) * dx
+    dx_G = dx if dx_lumped is None else dx_lumped
+    G = materials.G(phi)
+    if lump_transport:
+        F = G * ufl.inner(upper_convected_derivative(B, B_t, v), A) * dx_G
+    else:
+        F = G * ufl.inner(B_t, A) * dx_G
+        F += G * ufl.inner(upper_convected_derivative(B, 0 * B, v), A) * dx
+    F += materials.alpha(phi) * ufl.inner(B - I, A) * dx_G
     F += delta_stab * ufl.inner(ufl.grad(B), ufl.grad(A)) * dx
     if supg_tau is not None:
         w = v if supg_velocity is None else supg_velocity
