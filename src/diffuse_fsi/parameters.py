@@ -75,12 +75,13 @@ class Physics:
         _check_finite(self)
         if not -1.0 < self.elastic_cutoff <= 1.0:
             raise ParameterError(f"elastic_cutoff must be in (-1, 1], got {self.elastic_cutoff!r}")
-        if self.elastic_cutoff < 1.0 and self.trace_term:
-            raise ParameterError("trace_term (½ G'(φ) tr B) is implemented for elastic_cutoff = 1 only")
         if self.fraction not in ("linear", "smoothstep"):
             raise ParameterError(f"fraction must be 'linear' or 'smoothstep', got {self.fraction!r}")
-        if self.fraction == "smoothstep" and self.trace_term:
-            raise ParameterError("trace_term (½ G'(φ) tr B) is implemented for fraction = 'linear' only")
+        if self.trace_term and (self.fraction != "linear" or self.elastic_cutoff < 1.0):
+            # MaterialLaws.dG_dphi is the constant G' of the linear law
+            raise ParameterError(
+                "trace_term (½ G'(φ) tr B) is implemented for fraction = 'linear' and elastic_cutoff = 1 only"
+            )
         if self.viscosity_interpolation not in ("linear", "harmonic"):
             raise ParameterError(
                 f"viscosity_interpolation must be 'linear' or 'harmonic', got {self.viscosity_interpolation!r}"

@@ -275,6 +275,8 @@ class FSIProblem:
         stab = self.stabilisation
         h = ufl.CellDiameter(self.mesh)
         speed = ufl.sqrt(ufl.dot(v_k, v_k) + 1e-24)
+        # the transient streamline weight of the φ and B transports: c ((2/(Δt/2))² + (2|v_κ|/h)²)^(−1/2)
+        tau_transient = ((2.0 / hdt) ** 2 + (2.0 * speed / h) ** 2) ** -0.5
         qd = self.disc
         q_ns = stab.quadrature_degree or 2 * qd.degree_v
         q_B = stab.quadrature_degree or qd.degree_B + qd.degree_v
@@ -288,7 +290,7 @@ class FSIProblem:
         psi, kappa = ufl.TestFunctions(self.W_ch)
         tau_phi, source_phi = None, None
         if stab.supg_phi > 0:
-            tau_phi = stab.supg_phi * ((2.0 / hdt) ** 2 + (2.0 * speed / h) ** 2) ** -0.5
+            tau_phi = stab.supg_phi * tau_transient
             if exact is not None:
                 source_phi = phase_strong_residual(
                     exact["phi"], exact["m"], phi_t=exact["phi_t"], v=exact["v"], phi_lagged=exact["phi"],
@@ -324,7 +326,7 @@ class FSIProblem:
                 if stab.supg_B_tau == "streamline":
                     tau_B = stab.supg_B * h / (2.0 * speed)
                 else:
-                    tau_B = stab.supg_B * ((2.0 / hdt) ** 2 + (2.0 * speed / h) ** 2) ** -0.5
+                    tau_B = stab.supg_B * tau_transient
                 if exact is not None:
                     source_B = elastic_tensor_strong_residual(
                         exact["B"], B_t=exact["B_t"], v=exact["v"], phi=exact["phi"], materials=mat,
@@ -350,7 +352,7 @@ class FSIProblem:
                 "elastic_tensor", ufl.lhs(F), ufl.rhs(F), self.B["new"], [],
                 L_step=L_step, petsc_options=self._opts("elastic_tensor"), timer=self.timer,
             )  # fmt: skip
-            self._B_damping: tuple[fem.Function, fem.Expression, np.ndarray] | None = None
+            self._B_damping: tuple[fem.Function, fem.Expression, np.ndarray, int] | None = None
             if stab.B_extrapolation == "damped":
                 # nodal weight w(z) of the damped extrapolation (Stabilisation.B_extrapolation)
                 V_w, to_B = self.B["new"].function_space.sub(0).collapse()
@@ -361,7 +363,7 @@ class FSIProblem:
                 w_fun = fem.Function(V_w)
                 bs = self.B["new"].function_space.dofmap.index_map_bs
                 node = np.asarray(to_B) // bs  # the B node of each scalar dof
-                self._B_damping = (w_fun, fem.Expression(w_expr, V_w.element.interpolation_points), node)
+                self._B_damping = (w_fun, fem.Expression(w_expr, V_w.element.interpolation_points), node, bs)
         else:
             self.B_solver = None
             self._B_damping = None
@@ -666,11 +668,10 @@ class FSIProblem:
         half, old = self.B["new"].x.array, self.B["n"].x.array
         if self._B_damping is None:
             return 2.0 * half - old
-        w_fun, w_expr, node = self._B_damping
+        w_fun, w_expr, node, bs = self._B_damping
         w_fun.interpolate(w_expr)
-        w = np.empty(len(half) // self.B["new"].function_space.dofmap.index_map_bs)
+        w = np.empty(len(half) // bs)
         w[node] = w_fun.x.array
-        bs = len(half) // len(w)
         return half + np.repeat(w, bs) * (half - old)
 
     def correct_mass(self, key: str = "n") -> float:

@@ -80,7 +80,7 @@ def elastic_tensor_residual(
         F = G * ufl.inner(upper_convected_derivative(B, B_t, v), A) * dx_G
     else:
         F = G * ufl.inner(B_t, A) * dx_G
-        F += G * ufl.inner(upper_convected_derivative(B, 0 * B, v), A) * dx
+        F += G * ufl.inner(upper_convected_transport(B, v), A) * dx
     F += materials.alpha(phi) * ufl.inner(B - I, A) * dx_G
     F += delta_stab * ufl.inner(ufl.grad(B), ufl.grad(A)) * dx
     if supg_tau is not None:
@@ -94,8 +94,13 @@ def elastic_tensor_residual(
 
 def upper_convected_derivative(B: Any, B_t: Any, v: Any) -> Any:
     """B_t + (v·∇)B − (∇v)B − B(∇v)ᵀ."""
+    return B_t + upper_convected_transport(B, v)
+
+
+def upper_convected_transport(B: Any, v: Any) -> Any:
+    """(v·∇)B − (∇v)B − B(∇v)ᵀ: the upper-convected derivative without B_t."""
     grad_v = ufl.grad(v)
-    return B_t + ufl.dot(ufl.grad(B), v) - grad_v * B - B * grad_v.T
+    return ufl.dot(ufl.grad(B), v) - grad_v * B - B * grad_v.T
 
 
 def elastic_tensor_strong_residual(
