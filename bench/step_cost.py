@@ -65,6 +65,7 @@ def main() -> None:
     first = next(steps)
     first_s = time.perf_counter() - t1
     timer.reset()
+    counts0 = {s.name: dict(s.counts) for s in problem.solvers()}
     iters, cuts = [], 0
     t2 = time.perf_counter()
     for _ in range(args.steps):
@@ -76,6 +77,10 @@ def main() -> None:
     for group, ph in timer.as_dict().items():
         for phase, s in ph.items():
             phases[group][phase] = s / args.steps
+    # exact solves (assembly + factorisation) and defect corrections per step
+    solves = {
+        s.name: {k: (s.counts[k] - counts0[s.name][k]) / args.steps for k in s.counts} for s in problem.solvers()
+    }
     solve = timer.total("solve") / args.steps
     assemble = timer.total("assemble") / args.steps
     per_step = wall / args.steps
@@ -96,6 +101,7 @@ def main() -> None:
         "subiterations_mean": sum(iters) / len(iters),
         "cuts": cuts,
         "phases": dict(phases),
+        "solves_per_step": solves,
         # peak resident memory of each rank (ru_maxrss is in KiB on Linux)
         "max_rss_mb_per_rank": [m / 1024.0 for m in comm.allgather(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)],
         "unknowns": {
@@ -118,6 +124,9 @@ def main() -> None:
             ph = phases[group]
             print(f"  {group:<16} {ph.get('assemble', 0):9.4f} {ph.get('solve', 0):9.4f} "
                   f"{ph.get('other', 0) + ph.get('increments', 0):9.4f}")  # fmt: skip
+        print("  solves per step: " + ", ".join(
+            f"{name} {c['exact']:.2f} exact + {c['corrections']:.2f} corrections" for name, c in solves.items()
+        ))  # fmt: skip
         if args.json:
             Path(args.json).parent.mkdir(parents=True, exist_ok=True)
             Path(args.json).write_text(json.dumps(out, indent=2))

@@ -181,6 +181,7 @@ def build_problem(case: Case, comm: MPI.Comm = MPI.COMM_WORLD, msh: Any = None, 
         mass_correction=case.numerics.mass_correction and bool(case.bodies or case.initial.phi),
         timer=timer,
         stabilisation=case.stabilisation,
+        frozen_operators=case.subiterations.operators == "frozen",
     )
     problem.increment_floor = case.subiterations.increment_floor
     return problem

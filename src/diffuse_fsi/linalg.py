@@ -4,6 +4,18 @@ A :class:`LinearSolver` compiles its forms once, owns a preallocated matrix and
 vectors, and keeps its KSP between solves, so that MUMPS reuses the symbolic
 factorisation while the sparsity pattern is unchanged (every sub-iteration and
 step re-assembles values only).
+
+With ``frozen=True`` the operator is assembled and factorised only at the first
+solve after :meth:`LinearSolver.refresh` (the scheme calls it at the start of every
+step attempt); the later solves of the step are *defect corrections*
+
+    u ← u + A₀⁻¹ (b(u) − A(u) u),
+
+with the residual of the *current* forms (one vector assembly) and the stored
+factors of A₀. A sweep then costs a vector assembly and a triangular solve instead
+of a matrix assembly and a factorisation. The fixed point of the sub-iteration is
+unchanged: when the increments u_{κ+1} − u_κ = A₀⁻¹ r vanish, so does the residual of
+every sub-problem.
 """
 
 from __future__ import annotations
@@ -13,6 +25,7 @@ from typing import Any, Sequence
 import dolfinx.fem as fem
 import dolfinx.fem.petsc as fem_petsc
 import numpy as np
+import ufl
 from petsc4py import PETSc
 
 from diffuse_fsi.timing import PhaseTimer
@@ -50,6 +63,7 @@ class LinearSolver:
         fields: Sequence[tuple[str, np.ndarray]] = (),
         timer: PhaseTimer | None = None,
         jit_options: dict[str, Any] | None = None,
+        frozen: bool = False,
     ) -> None:
         self.name = name
         self.u = u
@@ -59,6 +73,12 @@ class LinearSolver:
             self.a = fem.form(a, jit_options=jit_options)
             self.L = fem.form(L, jit_options=jit_options)
             self.L_step = fem.form(L_step, jit_options=jit_options) if L_step is not None else None
+            # the residual b − A u of the current forms at the current u (defect correction)
+            self.R = fem.form(L - ufl.action(a, u), jit_options=jit_options) if frozen else None
+        self.frozen = frozen
+        self._stale = True  # the operator must be assembled (and factorised) at the next solve
+        self.corrections = 0  # defect corrections since the last factorisation
+        self.counts = {"exact": 0, "corrections": 0}  # solves of each kind so far
         self.A = fem_petsc.create_matrix(self.a)
         self.b = fem_petsc.create_vector(fem.extract_function_spaces([self.L])[0])
         self.x = self.b.duplicate()
@@ -166,7 +186,16 @@ class LinearSolver:
             if self.nullspace is not None:
                 self.nullspace.remove(self.b)
 
+    def refresh(self) -> None:
+        """Assemble and factorise the operator at the next solve (``frozen`` solvers)."""
+        self._stale = True
+
     def solve(self) -> fem.Function:
+        if self.frozen and not self._stale:
+            return self._correct()
+        self._stale = False
+        self.corrections = 0
+        self.counts["exact"] += 1
         self.assemble()
         with self.timer(self.name, "solve"):
             self.ksp.solve(self.b, self.x)
@@ -177,6 +206,33 @@ class LinearSolver:
         with self.timer(self.name, "other"):
             self.x.ghostUpdate(addv=PETSc.InsertMode.INSERT, mode=PETSc.ScatterMode.FORWARD)
             fem_petsc.assign(self.x, self.u)
+        return self.u
+
+    def _correct(self) -> fem.Function:
+        """u ← u + A₀⁻¹ (b − A u): the residual of the current forms, the stored factors."""
+        r = self.b  # the right-hand side of the last exact solve is not needed again
+        with self.timer(self.name, "assemble"):
+            with r.localForm() as loc:
+                loc.set(0.0)
+            fem_petsc.assemble_vector(r, self.R)
+            r.ghostUpdate(addv=PETSc.InsertMode.ADD, mode=PETSc.ScatterMode.REVERSE)
+            if self.b_step is not None:
+                r.axpy(1.0, self.b_step)
+            # Dirichlet rows: g − u (zero while u keeps the step's boundary values)
+            fem_petsc.set_bc(r, self.bcs, x0=self.u.x.petsc_vec, alpha=1.0)
+            if self.nullspace is not None:
+                self.nullspace.remove(r)
+        with self.timer(self.name, "solve"):
+            self.ksp.solve(r, self.x)
+        reason = self.ksp.getConvergedReason()
+        if reason < 0:
+            raise LinearSolveError(f"{self.name}: KSP diverged in a defect correction (reason {reason})")
+        self.iterations = self.ksp.getIterationNumber()
+        self.corrections += 1
+        self.counts["corrections"] += 1
+        with self.timer(self.name, "other"):
+            self.u.x.petsc_vec.axpy(1.0, self.x)
+            self.u.x.scatter_forward()
         return self.u
 
     def destroy(self) -> None:

@@ -170,6 +170,7 @@ def build_problem(
         discretisation=discretisation,
         timer=timer,
         stabilisation=case.stabilisation,
+        frozen_operators=case.control.operators == "frozen",
     )
     problem.set_initial_exact(0.0)
     return problem, dt

@@ -252,9 +252,23 @@ class SubIterationControl:
     #: converge in at most ``grow_iterations`` sweeps (never beyond the nominal Δt)
     grow_after: int = 0
     grow_iterations: int = 8
+    #: "current": every sweep assembles and factorises each sub-problem's operator
+    #: with the latest iterate (the paper's Algorithm 1). "frozen": the operators are
+    #: assembled and factorised at the first sweep of a step and reused; the later
+    #: sweeps are defect corrections z ← z + A₀⁻¹ (b − A z) with the residual of the
+    #: current forms (:class:`~diffuse_fsi.linalg.LinearSolver`). Same fixed point, far
+    #: cheaper sweeps.
+    operators: str = "current"
+    #: with frozen operators: re-factorise when a sweep reduces the largest
+    #: increment by less than this factor (0: never within a step)
+    refresh_ratio: float = 0.7
 
     def __post_init__(self) -> None:
         _check_finite(self)
+        if self.operators not in ("current", "frozen"):
+            raise ParameterError(f"operators must be 'current' or 'frozen', got {self.operators!r}")
+        if not 0.0 <= self.refresh_ratio < 1.0:
+            raise ParameterError(f"refresh_ratio must be in [0, 1), got {self.refresh_ratio!r}")
         if self.acceleration not in ("none", "aitken"):
             raise ParameterError(f"acceleration must be 'none' or 'aitken', got {self.acceleration!r}")
         if not 0 < self.omega_min <= self.omega0 <= self.omega_max:

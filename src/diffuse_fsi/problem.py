@@ -118,8 +118,10 @@ class FSIProblem:
         forcing_quadrature_degree: int = 8,
         mass_correction: bool = False,
         stabilisation: Stabilisation = Stabilisation(),
+        frozen_operators: bool = False,
     ) -> None:
         self.mesh = mesh
+        self.frozen_operators = frozen_operators
         self.stabilisation = stabilisation
         self.comm = mesh.comm
         self.physics = physics
@@ -315,6 +317,7 @@ class FSIProblem:
             "cahn_hilliard", ufl.lhs(F), ufl.rhs(F), self.ch["new"], self.bcs_ch,
             L_step=L_step, petsc_options=self._opts("cahn_hilliard"),
             fields=[("phi", self.map_phi), ("m", self.map_m)], timer=self.timer,
+            frozen=self.frozen_operators,
         )  # fmt: skip
 
         # --- transport of B (m5) -------------------------------------------
@@ -351,6 +354,7 @@ class FSIProblem:
             self.B_solver: LinearSolver | None = LinearSolver(
                 "elastic_tensor", ufl.lhs(F), ufl.rhs(F), self.B["new"], [],
                 L_step=L_step, petsc_options=self._opts("elastic_tensor"), timer=self.timer,
+                frozen=self.frozen_operators,
             )  # fmt: skip
             self._B_damping: tuple[fem.Function, fem.Expression, np.ndarray, int] | None = None
             if stab.B_extrapolation == "damped":
@@ -411,6 +415,7 @@ class FSIProblem:
             L_step=L_step, petsc_options=self._opts("navier_stokes"),
             nullspace_dofs=self.map_p if self.pressure_nullspace else None,
             fields=[("u", self.map_v), ("p", self.map_p)], timer=self.timer,
+            frozen=self.frozen_operators,
         )  # fmt: skip
         self._p_mean = fem.form(ufl.split(self.ns["new"])[1] * dx)
         self._volume = self.comm.allreduce(
@@ -541,6 +546,12 @@ class FSIProblem:
         self._set_time(t_n + 0.5 * dt, "half")
         for solver in self.solvers():
             solver.update_step_terms()
+            solver.refresh()
+
+    def refresh_operators(self) -> None:
+        """Re-assemble and re-factorise every sub-problem at the next sweep (frozen operators)."""
+        for solver in self.solvers():
+            solver.refresh()
 
     def _set_time(self, t: float, target: str) -> None:
         self.t.value = t

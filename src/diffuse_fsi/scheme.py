@@ -15,6 +15,7 @@ Per step (SPEC §2)::
         increments()              # ‖z_{κ+1} − z_κ‖ / ‖z_{κ+1}‖ for v, φ, B
         [relax(ω_κ)]              # Aitken: z_{κ+1} ← z_κ + ω_κ (z̃_{κ+1} − z_κ)
     until all < tol               # or stall at round-off / divergence / max_iter
+                                  # [frozen operators: re-factorise on a slow sweep]
     finish_step()                 # extrapolate to t^{n+1}, shift levels
 
 Aitken's Δ² in the Irons–Tuck form (as in partitioned FSI, Küttler & Wall 2008):
@@ -123,6 +124,7 @@ def fixed_point(problem: CoupledProblem, control: SubIterationControl) -> FixedP
     worst: list[float] = []
     omegas: list[float] = []
     aitken = control.acceleration == "aitken"
+    frozen = control.operators == "frozen" and control.refresh_ratio > 0.0
     r_prev = None
     omega = control.omega0
     while True:
@@ -135,6 +137,9 @@ def fixed_point(problem: CoupledProblem, control: SubIterationControl) -> FixedP
         status = _classify(worst, control)
         if status is not None:
             return FixedPointResult(status, len(history), history, control.accept_stall, omegas)
+        if frozen and len(worst) >= 2 and worst[-1] > control.refresh_ratio * worst[-2]:
+            # the frozen operators no longer contract the sweep well: re-factorise
+            problem.refresh_operators()  # type: ignore[attr-defined]
         if aitken:
             relaxable: Any = problem
             r = relaxable.sweep_residual()

@@ -29,6 +29,11 @@ def contact_metrics(rows: Sequence[dict[str, Any]], h_contact: float) -> dict[st
     - ``lowest_centroid_y`` and its time;
     - ``rebound_height``: the rise of the centroid after its lowest point (max after
       − min), 0 if it never rises;
+    - ``max_fall_speed`` (−min v_y) and its time; ``reversal_time``: the first t after
+      it where v_y ≥ 0 (the bounce, or the stop), None if the body is still falling;
+      ``min_gap`` and its time. With a φ = 1 wall (no wetting) a film of the profile
+      stays between body and wall, so the gap can stay above one mesh size while the
+      body has stopped: the reversal is the contact that the gap criterion misses;
     - ``final_centroid_y``, ``final_gap``, ``final_velocity_y``, ``t_end``;
     - ``max_mass_drift_rel``.
     """
@@ -41,6 +46,10 @@ def contact_metrics(rows: Sequence[dict[str, Any]], h_contact: float) -> dict[st
     contact = next((ti for ti, g in zip(t, gap) if g < h_contact), None)
     i_min = min(range(len(y)), key=y.__getitem__)
     rebound = max(y[i_min:]) - y[i_min]
+    vy = [float(r["velocity_y"]) for r in rows]
+    i_fast = min(range(len(vy)), key=vy.__getitem__)
+    reversal = next((ti for ti, v in zip(t[i_fast:], vy[i_fast:]) if v >= 0.0), None) if vy[i_fast] < 0 else None
+    i_gap = min(range(len(gap)), key=gap.__getitem__)
     reopened = None
     if contact is not None:
         after = [g for ti, g in zip(t, gap) if ti >= contact]
@@ -50,6 +59,11 @@ def contact_metrics(rows: Sequence[dict[str, Any]], h_contact: float) -> dict[st
         "lowest_centroid_y": y[i_min],
         "lowest_time": t[i_min],
         "rebound_height": rebound,
+        "max_fall_speed": -vy[i_fast],
+        "max_fall_speed_time": t[i_fast],
+        "reversal_time": reversal,
+        "min_gap": gap[i_gap],
+        "min_gap_time": t[i_gap],
         "gap_reopening_after_contact": reopened,
         "final_centroid_y": y[-1],
         "final_gap": gap[-1],
@@ -160,7 +174,8 @@ def format_table(table: list[dict[str, Any]]) -> str:
             return f"{v:.4g}" if math.isfinite(v) else str(v)
         return str(v)
 
-    cols = ["eps", "contact_time", "lowest_centroid_y", "rebound_height", "final_centroid_y", "t_end",
+    cols = ["eps", "contact_time", "reversal_time", "min_gap", "max_fall_speed", "lowest_centroid_y",
+            "rebound_height", "final_centroid_y", "t_end",
             "max_mass_drift_rel", "status"]  # fmt: skip
     lines = ["  ".join(f"{c:>18}" for c in cols)]
     for row in table:

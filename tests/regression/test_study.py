@@ -12,9 +12,10 @@ import pytest
 from diffuse_fsi.study import contact_metrics
 
 
-def _rows(ts, ys, gaps):
-    return [{"t": t, "centroid_y": y, "gap_bottom_interp": g, "velocity_y": 0.0, "mass_drift_rel": 1e-15}
-            for t, y, g in zip(ts, ys, gaps)]  # fmt: skip
+def _rows(ts, ys, gaps, vys=None):
+    vys = vys if vys is not None else [0.0] * len(ts)
+    return [{"t": t, "centroid_y": y, "gap_bottom_interp": g, "velocity_y": v, "mass_drift_rel": 1e-15}
+            for t, y, g, v in zip(ts, ys, gaps, vys)]  # fmt: skip
 
 
 def test_contact_metrics_of_a_bounce():
@@ -22,8 +23,12 @@ def test_contact_metrics_of_a_bounce():
     ts = [0, 1, 2, 3, 4, 5, 6, 7]
     ys = [1.0, 0.8, 0.5, 0.3, 0.25, 0.45, 0.35, 0.3]
     gaps = [0.8, 0.6, 0.3, 0.05, 0.01, 0.2, 0.1, 0.05]
-    m = contact_metrics(_rows(ts, ys, gaps), h_contact=0.1)
+    vys = [0.0, -0.25, -0.3, -0.1, 0.05, 0.1, -0.05, 0.0]
+    m = contact_metrics(_rows(ts, ys, gaps, vys), h_contact=0.1)
     assert m["contact_time"] == 3
+    assert m["max_fall_speed"] == 0.3 and m["max_fall_speed_time"] == 2
+    assert m["reversal_time"] == 4  # v_y >= 0 first after the fastest fall
+    assert m["min_gap"] == 0.01 and m["min_gap_time"] == 4
     assert m["lowest_centroid_y"] == 0.25 and m["lowest_time"] == 4
     assert m["rebound_height"] == pytest.approx(0.2)
     assert m["gap_reopening_after_contact"] == pytest.approx(0.1)
@@ -34,6 +39,18 @@ def test_contact_metrics_without_contact():
     m = contact_metrics(_rows([0, 1, 2], [1.0, 0.9, 0.7], [0.8, 0.7, 0.5]), h_contact=0.1)
     assert m["contact_time"] is None and m["gap_reopening_after_contact"] is None
     assert m["rebound_height"] == 0.0
+    assert m["reversal_time"] is None  # at rest throughout: no fall, no reversal
+
+
+def test_reversal_is_the_contact_when_a_film_keeps_the_gap_open():
+    """The body stops and bounces 0.05 above the wall (a φ = 1 film): no gap contact at
+    h = 0.02, but the reversal time and the smallest gap report it."""
+    ts = [0, 1, 2, 3, 4]
+    m = contact_metrics(_rows(ts, [1.0, 0.7, 0.45, 0.4, 0.42], [0.6, 0.3, 0.06, 0.05, 0.07],
+                              [-0.1, -0.3, -0.1, 0.02, 0.01]), h_contact=0.02)  # fmt: skip
+    assert m["contact_time"] is None
+    assert m["reversal_time"] == 3 and m["min_gap"] == 0.05
+    assert m["rebound_height"] == pytest.approx(0.02)
 
 
 def test_study_cli_end_to_end(tmp_path):

@@ -230,6 +230,9 @@ def test_stabilisation_rejects_unknown_tau_and_defaults_off():
         ({"omega0": 0.0}, "omega"),
         ({"omega_min": 0.5, "omega0": 0.4}, "omega"),
         ({"omega_max": 0.9}, "omega"),
+        ({"operators": "lagged"}, "operators"),
+        ({"refresh_ratio": 1.0}, "refresh_ratio"),
+        ({"refresh_ratio": -0.1}, "refresh_ratio"),
     ],
 )
 def test_subiteration_acceleration_rejections(kwargs, match):

@@ -453,3 +453,31 @@ def test_step_controller_state_carries_over_a_restart():
     rest = [i.dt for i in time_steps(fake, dt=0.1, t_end=1.0, t0=last.t, step0=last.step, control=control,
                                      dt_start=last.next_dt, easy_start=last.easy_steps)]  # fmt: skip
     assert [i.dt for i in first] + rest == pytest.approx(full, abs=1e-15)
+
+
+class RefreshingProblem(FakeProblem):
+    """A fake with frozen operators: counts the re-factorisations the loop asks for."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.refreshes: list[int] = []
+
+    def refresh_operators(self) -> None:
+        self.refreshes.append(self.sweep)
+
+
+@pytest.mark.parametrize("rate, expected", [(0.3, []), (0.8, list(range(2, 200)))])
+def test_frozen_operators_refresh_on_slow_sweeps(rate, expected):
+    """With ``operators = "frozen"`` the loop re-factorises after every sweep that cuts
+    the largest increment by less than ``refresh_ratio`` (0.7), never after a fast one;
+    with the default ``operators = "current"`` it never asks."""
+    control = SubIterationControl(tol=1e-10, max_iter=200, stall_tol=0.0, operators="frozen")
+    fake = RefreshingProblem({"phi": rate, "v": rate})
+    fake.prepare_step(0.0, 0.5)
+    result = fixed_point(fake, control)
+    assert result.status == CONVERGED
+    assert fake.refreshes == expected[: max(result.iterations - 2, 0)]
+    plain = RefreshingProblem({"phi": rate, "v": rate})
+    plain.prepare_step(0.0, 0.5)
+    fixed_point(plain, SubIterationControl(tol=1e-10, max_iter=200, stall_tol=0.0))
+    assert plain.refreshes == []
