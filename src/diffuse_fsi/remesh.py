@@ -44,19 +44,58 @@ def interface_points(problem: Any, key: str = "n") -> np.ndarray:
     return np.concatenate(gathered) if gathered else np.empty((0, 3))
 
 
-def distance_to_points(points: np.ndarray, chunk: int = 2048) -> Any:
-    """x (3, M) -> distance (M,) to the nearest of ``points`` (N, 3), brute force in chunks."""
+def decimate(points: np.ndarray, spacing: float) -> np.ndarray:
+    """One point per cell of a grid of ``spacing``: the lexicographically smallest, so
+    the result depends on the point set only (not on its order, i.e. the rank count).
+    The distance to the kept points exceeds the distance to all points by at most
+    spacing·√3."""
     pts = np.asarray(points, dtype=np.float64)
+    if pts.size == 0 or spacing <= 0:
+        return pts
+    pts = pts[np.lexsort(pts.T[::-1])]
+    keys = np.floor(pts / spacing).astype(np.int64)
+    _, first = np.unique(keys, axis=0, return_index=True)
+    return pts[np.sort(first)]
+
+
+def distance_to_points(points: np.ndarray, chunk: int = 4096, cutoff: float = np.inf) -> Any:
+    """x (3, M) -> distance (M,) to the nearest of ``points`` (N, 3): exact where it
+    is below ``cutoff``, ``cutoff`` (a lower bound) elsewhere; exact everywhere if
+    ``cutoff`` is infinite. With a finite cutoff the points are binned in a grid of
+    that spacing and each x is compared with the points of its 3^d neighbouring bins
+    only; the comparisons are |x|² − 2 x·p + |p|², in chunks."""
+    pts = np.asarray(points, dtype=np.float64)
+
+    def nearest(xt: np.ndarray, p: np.ndarray) -> np.ndarray:
+        out = np.full(xt.shape[0], np.inf)
+        if p.size == 0:
+            return out
+        p2 = (p * p).sum(axis=1)
+        for i in range(0, xt.shape[0], chunk):
+            block = xt[i : i + chunk]
+            d2 = (block * block).sum(axis=1)[:, None] - 2.0 * (block @ p.T) + p2[None, :]
+            out[i : i + chunk] = np.sqrt(np.clip(d2.min(axis=1), 0.0, None))
+        return out
+
+    if not np.isfinite(cutoff) or pts.size == 0:
+        return lambda x: nearest(np.asarray(x, dtype=np.float64).T, pts)
+    bins: dict[tuple[int, ...], list[int]] = {}
+    for i, key in enumerate(map(tuple, np.floor(pts / cutoff).astype(np.int64))):
+        bins.setdefault(key, []).append(i)
+    offsets = np.array(np.meshgrid(*[[-1, 0, 1]] * 3, indexing="ij")).reshape(3, -1).T
 
     def distance(x: np.ndarray) -> np.ndarray:
         xt = np.asarray(x, dtype=np.float64).T  # (M, 3)
-        out = np.full(xt.shape[0], np.inf)
-        if pts.size == 0:
-            return out
-        for i in range(0, xt.shape[0], chunk):
-            block = xt[i : i + chunk]
-            d2 = ((block[:, None, :] - pts[None, :, :]) ** 2).sum(axis=2)
-            out[i : i + chunk] = np.sqrt(d2.min(axis=1))
+        out = np.full(xt.shape[0], cutoff)
+        keys = np.floor(xt / cutoff).astype(np.int64)
+        uniq, inverse = np.unique(keys, axis=0, return_inverse=True)
+        order = np.argsort(inverse.ravel(), kind="stable")
+        starts = np.searchsorted(inverse.ravel()[order], np.arange(len(uniq) + 1))
+        for b, key in enumerate(uniq):
+            near = [i for off in offsets for i in bins.get(tuple(key + off), ())]
+            if near:
+                idx = order[starts[b] : starts[b + 1]]
+                out[idx] = np.minimum(nearest(xt[idx], pts[near]), cutoff)
         return out
 
     return distance
@@ -73,15 +112,27 @@ def adapted_mesh(case: Any, points: np.ndarray, comm: MPI.Comm) -> Any:
 
     base = build_mesh(base_case(case), comm)
     m = case.mesh
-    return meshing.refine_band(base, distance_to_points(points), m.band_width, m.band_h, max_rounds=m.max_rounds)
+    # the band is only as sharp as the node spacing of the points: thin them to h/2
+    pts = decimate(points, 0.5 * m.band_h)
+    # refine_band asks whether the distance is below width + h (h ≤ the base cell's
+    # diameter): beyond that, a lower bound does
+    dom = case.domain
+    h_base = np.sqrt(dom.dim) * max((u - lo) / n for lo, u, n in zip(dom.lower, dom.upper, dom.cells))
+    distance = distance_to_points(pts, cutoff=m.band_width + 1.01 * h_base)
+    return meshing.refine_band(base, distance, m.band_width, m.band_h, max_rounds=m.max_rounds)
 
 
 class _Interpolator:
     """Non-matching interpolation from ``V_from`` to ``V_to`` (another mesh); the
     point ownership data (the expensive part: locating the nodes of V_to in the old
-    mesh) is computed once and reused for every time level."""
+    mesh) is computed once and reused for every time level, and for every target
+    space with the same interpolation points (P2 φ, m and v; P1 p and B): pass the
+    interpolator made for one of them as ``like``."""
 
-    def __init__(self, V_to: fem.FunctionSpace, V_from: fem.FunctionSpace) -> None:
+    def __init__(self, V_to: fem.FunctionSpace, V_from: fem.FunctionSpace, like: "_Interpolator | None" = None) -> None:
+        if like is not None:
+            self.cells, self.data = like.cells, like.data
+            return
         tdim = V_to.mesh.topology.dim
         imap = V_to.mesh.topology.index_map(tdim)
         self.cells = np.arange(imap.size_local + imap.num_ghosts, dtype=np.int32)
@@ -90,6 +141,11 @@ class _Interpolator:
     def __call__(self, dst: fem.Function, src: fem.Function) -> None:
         dst.interpolate_nonmatching(src, self.cells, self.data)
         dst.x.scatter_forward()
+
+
+def _same_points(V: fem.FunctionSpace, W: fem.FunctionSpace) -> bool:
+    a, b = V.element.interpolation_points, W.element.interpolation_points
+    return a.shape == b.shape and bool(np.array_equal(a, b))
 
 
 def transfer(old: Any, new: Any) -> dict[str, float]:
@@ -101,8 +157,16 @@ def transfer(old: Any, new: Any) -> dict[str, float]:
     # (mixed group, dof map of the sub-field, collapsed space of the sub-field)
     fields = [("ch", "map_phi", "V_phi"), ("ch", "map_m", "V_m"), ("ns", "map_v", "V_v"), ("ns", "map_p", "V_p")]
     defects = {}
+    made: list[tuple[fem.FunctionSpace, _Interpolator]] = []
+
+    def interpolator(V_to: fem.FunctionSpace, V_from: fem.FunctionSpace) -> _Interpolator:
+        like = next((ip for W, ip in made if _same_points(W, V_to)), None)
+        ip = _Interpolator(V_to, V_from, like)
+        made.append((V_to, ip))
+        return ip
+
     for group, map_name, space in fields:
-        interpolate = _Interpolator(getattr(new, space), getattr(old, space))
+        interpolate = interpolator(getattr(new, space), getattr(old, space))
         src = fem.Function(getattr(old, space))
         dst = fem.Function(getattr(new, space))
         for key in ("n", "nm1"):
@@ -111,7 +175,7 @@ def transfer(old: Any, new: Any) -> dict[str, float]:
             interpolate(dst, src)
             getattr(new, group)[key].x.array[getattr(new, map_name)] = dst.x.array
     if old.B_solver is not None:
-        interpolate = _Interpolator(new.V_B, old.V_B)
+        interpolate = interpolator(new.V_B, old.V_B)
         for key in ("n", "nm1"):
             interpolate(new.B[key], old.B[key])
     for levels in (new.ch, new.ns, new.B):

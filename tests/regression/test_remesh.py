@@ -144,3 +144,38 @@ def test_remeshing_under_mpi_matches_serial(tmp_path, mpi_runner):
             worst = max(worst, abs(a - b) / max(abs(b), 1e-14))
             assert a == pytest.approx(b, rel=1e-9, abs=1e-14), (rs["step"], key)
     print("worst relative difference", worst)
+
+
+# --- the distance of the band: thinned points, binned search ---------------------
+def _cloud(n: int, seed: int = 0) -> np.ndarray:
+    """n points on a circle of radius 0.2 with a 0.01-wide jitter, z = 0."""
+    rng = np.random.default_rng(seed)
+    a = rng.uniform(0, 2 * np.pi, n)
+    r = 0.2 + rng.uniform(-0.005, 0.005, n)
+    return np.stack([0.5 + r * np.cos(a), 0.5 + r * np.sin(a), np.zeros(n)], axis=1)
+
+
+def test_decimate_is_order_independent_and_within_its_bound():
+    pts = _cloud(4000)
+    s = 0.004
+    kept = remesh.decimate(pts, s)
+    assert len(kept) < len(pts) / 3
+    again = remesh.decimate(pts[np.random.default_rng(1).permutation(len(pts))], s)
+    assert np.array_equal(kept, again)  # the set of a rank split does not matter
+    x = np.random.default_rng(2).uniform(0, 1, (3, 500))
+    x[2] = 0.0
+    exact = remesh.distance_to_points(pts)(x)
+    thin = remesh.distance_to_points(kept)(x)
+    assert np.all(thin >= exact - 1e-14) and np.all(thin - exact <= s * np.sqrt(3.0))
+
+
+def test_binned_distance_is_exact_below_the_cutoff():
+    pts = _cloud(3000)
+    x = np.random.default_rng(3).uniform(0, 1, (3, 4000))
+    x[2] = 0.0
+    exact = remesh.distance_to_points(pts)(x)
+    binned = remesh.distance_to_points(pts, cutoff=0.05)(x)
+    below = exact < 0.05
+    assert below.sum() > 500
+    assert np.allclose(binned[below], exact[below], rtol=0, atol=1e-12)
+    assert np.all(binned[~below] == 0.05)
