@@ -548,6 +548,14 @@ class FSIProblem:
             solver.update_step_terms()
             solver.refresh()
 
+    def destroy(self) -> None:
+        """Free the PETSc objects (matrices, MUMPS factors, KSPs) now, not when the
+        garbage collector reaches this problem's reference cycles: a remesh replaces
+        the problem every few steps, and the factors of a 270k-unknown system are
+        hundreds of MB."""
+        for solver in (*self.solvers(), self.proj_solver):
+            solver.destroy()
+
     def refresh_operators(self) -> None:
         """Re-assemble and re-factorise every sub-problem at the next sweep (frozen operators)."""
         for solver in self.solvers():

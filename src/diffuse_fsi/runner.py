@@ -15,6 +15,7 @@ Output directory layout::
 from __future__ import annotations
 
 import csv
+import gc
 import json
 import signal
 import time
@@ -412,6 +413,11 @@ def _remesh(case: Case, problem: Any, comm: MPI.Comm, timer: PhaseTimer) -> tupl
     new = build_problem(case, comm, msh=msh, timer=timer)
     t2 = time.perf_counter()
     defects = remesh.transfer(problem, new)
+    # free the old mesh's factors and fields now: left to the garbage collector, the
+    # old problems' reference cycles outlive many remeshes (measured at the paper's
+    # resolution on 2 ranks: +0.8 GB per rank per remesh)
+    problem.destroy()
+    gc.collect()
     new.mesh_points = points
     t3 = time.perf_counter()
     tdim = msh.topology.dim

@@ -179,3 +179,19 @@ def test_binned_distance_is_exact_below_the_cutoff():
     assert below.sum() > 500
     assert np.allclose(binned[below], exact[below], rtol=0, atol=1e-12)
     assert np.all(binned[~below] == 0.05)
+
+
+def test_remesh_frees_the_old_problem():
+    """The runner's remesh destroys the old problem's matrices, factors and KSPs at
+    once: left to the garbage collector they piled up at +0.8 GB per rank per remesh
+    at the paper's resolution."""
+    from diffuse_fsi.runner import _remesh
+    from diffuse_fsi.timing import PhaseTimer
+
+    case = _case()
+    old = build_problem(case, MPI.COMM_WORLD)
+    solvers = [*old.solvers(), old.proj_solver]
+    new, entry = _remesh(case, old, MPI.COMM_WORLD, PhaseTimer())
+    assert entry["cells"] > 0 and new is not old
+    assert all(s.ksp.handle == 0 and s.A.handle == 0 and s.b.handle == 0 for s in solvers)
+    assert all(s.ksp.handle != 0 for s in new.solvers())
