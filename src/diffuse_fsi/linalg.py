@@ -77,7 +77,6 @@ class LinearSolver:
             self.R = fem.form(L - ufl.action(a, u), jit_options=jit_options) if frozen else None
         self.frozen = frozen
         self._stale = True  # the operator must be assembled (and factorised) at the next solve
-        self.corrections = 0  # defect corrections since the last factorisation
         self.counts = {"exact": 0, "corrections": 0}  # solves of each kind so far
         self.A = fem_petsc.create_matrix(self.a)
         self.b = fem_petsc.create_vector(fem.extract_function_spaces([self.L])[0])
@@ -194,19 +193,21 @@ class LinearSolver:
         if self.frozen and not self._stale:
             return self._correct()
         self._stale = False
-        self.corrections = 0
         self.counts["exact"] += 1
         self.assemble()
-        with self.timer(self.name, "solve"):
-            self.ksp.solve(self.b, self.x)
-        reason = self.ksp.getConvergedReason()
-        if reason < 0:
-            raise LinearSolveError(f"{self.name}: KSP diverged (reason {reason})")
-        self.iterations = self.ksp.getIterationNumber()
+        self._ksp_solve(self.b, "")
         with self.timer(self.name, "other"):
             self.x.ghostUpdate(addv=PETSc.InsertMode.INSERT, mode=PETSc.ScatterMode.FORWARD)
             fem_petsc.assign(self.x, self.u)
         return self.u
+
+    def _ksp_solve(self, rhs: PETSc.Vec, what: str) -> None:
+        with self.timer(self.name, "solve"):
+            self.ksp.solve(rhs, self.x)
+        reason = self.ksp.getConvergedReason()
+        if reason < 0:
+            raise LinearSolveError(f"{self.name}: KSP diverged{what} (reason {reason})")
+        self.iterations = self.ksp.getIterationNumber()
 
     def _correct(self) -> fem.Function:
         """u ← u + A₀⁻¹ (b − A u): the residual of the current forms, the stored factors."""
@@ -222,13 +223,7 @@ class LinearSolver:
             fem_petsc.set_bc(r, self.bcs, x0=self.u.x.petsc_vec, alpha=1.0)
             if self.nullspace is not None:
                 self.nullspace.remove(r)
-        with self.timer(self.name, "solve"):
-            self.ksp.solve(r, self.x)
-        reason = self.ksp.getConvergedReason()
-        if reason < 0:
-            raise LinearSolveError(f"{self.name}: KSP diverged in a defect correction (reason {reason})")
-        self.iterations = self.ksp.getIterationNumber()
-        self.corrections += 1
+        self._ksp_solve(r, " in a defect correction")
         self.counts["corrections"] += 1
         with self.timer(self.name, "other"):
             self.u.x.petsc_vec.axpy(1.0, self.x)
