@@ -262,11 +262,19 @@ class SubIterationControl:
     #: with frozen operators: re-factorise when a sweep reduces the largest
     #: increment by less than this factor (0: never within a step)
     refresh_ratio: float = 0.7
+    #: with frozen operators: re-factorise at the first sweep of every K-th step
+    #: (and whenever Δt changes, after a remesh or a restart, and after a slow
+    #: sweep); K > 1 reuses the factors across steps. A restart equals the
+    #: uninterrupted run exactly when it starts where the latter re-factorised
+    #: (checkpoints on remesh steps with ``refresh_every = mesh.remesh_every``)
+    refresh_every: int = 1
 
     def __post_init__(self) -> None:
         _check_finite(self)
         if self.operators not in ("current", "frozen"):
             raise ParameterError(f"operators must be 'current' or 'frozen', got {self.operators!r}")
+        if self.refresh_every < 1:
+            raise ParameterError(f"refresh_every must be >= 1, got {self.refresh_every!r}")
         if not 0.0 <= self.refresh_ratio < 1.0:
             raise ParameterError(f"refresh_ratio must be in [0, 1), got {self.refresh_ratio!r}")
         if self.acceleration not in ("none", "aitken"):

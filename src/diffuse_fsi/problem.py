@@ -119,9 +119,14 @@ class FSIProblem:
         mass_correction: bool = False,
         stabilisation: Stabilisation = Stabilisation(),
         frozen_operators: bool = False,
+        refresh_every: int = 1,
     ) -> None:
         self.mesh = mesh
         self.frozen_operators = frozen_operators
+        self.refresh_every = refresh_every
+        # steps since the frozen operators were factorised, and the Δt they were made with
+        self._operator_age = 0
+        self._operator_dt: float | None = None
         self.stabilisation = stabilisation
         self.comm = mesh.comm
         self.physics = physics
@@ -544,9 +549,10 @@ class FSIProblem:
         self._t_n = t_n
         self._dt = dt
         self._set_time(t_n + 0.5 * dt, "half")
+        if dt != self._operator_dt or self._operator_age >= self.refresh_every:
+            self.refresh_operators()
         for solver in self.solvers():
             solver.update_step_terms()
-            solver.refresh()
 
     def destroy(self) -> None:
         """Free the PETSc objects (matrices, MUMPS factors, KSPs) now, not when the
@@ -558,6 +564,8 @@ class FSIProblem:
 
     def refresh_operators(self) -> None:
         """Re-assemble and re-factorise every sub-problem at the next sweep (frozen operators)."""
+        self._operator_age = 0
+        self._operator_dt = getattr(self, "_dt", None)
         for solver in self.solvers():
             solver.refresh()
 
@@ -679,6 +687,7 @@ class FSIProblem:
         if self.mass_correction:
             self.correct_mass()
         self.dt_prev = self._dt
+        self._operator_age += 1
 
     def _extrapolate_B(self) -> np.ndarray:
         """B^{n+1} = B^{n+1/2} + w (B^{n+1/2} − Bⁿ): w ≡ 1 (eq. ex2, Crank–Nicolson) or,

@@ -27,6 +27,9 @@ def _rows(path: Path) -> list[dict[str, str]]:
 
 
 def test_restart_equals_uninterrupted(tmp_path):
+    """To round-off (the issue asks 1e-10): the checkpoint at step 2 is also where the
+    uninterrupted run re-factorises its frozen operators (refresh_every = 4 in the
+    case), as the restarted one must; without that the runs differ by 7e-12."""
     case = load_case(builtin_case_files()["falling-ball-case1"], COARSE + ["time.end=0.0008"])
     full = run(case, tmp_path / "full", quiet=True)
     assert full.steps == 4
@@ -38,7 +41,7 @@ def test_restart_equals_uninterrupted(tmp_path):
     for ra, rb in zip(a, b):
         for key in ("mass", "centroid_y", "velocity_y", "kinetic_energy", "gap_bottom"):
             va, vb = float(ra[key]), float(rb[key])
-            assert vb == pytest.approx(va, rel=1e-10, abs=1e-14), (ra["step"], key)
+            assert vb == pytest.approx(va, rel=1e-13, abs=1e-15), (ra["step"], key)
     # the ball falls; ∫φ is held by the mass correction to round-off
     assert float(a[-1]["velocity_y"]) < 0.0
     assert max(abs(float(r["mass_drift_rel"])) for r in a) < 1e-12

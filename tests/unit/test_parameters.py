@@ -233,6 +233,7 @@ def test_stabilisation_rejects_unknown_tau_and_defaults_off():
         ({"operators": "lagged"}, "operators"),
         ({"refresh_ratio": 1.0}, "refresh_ratio"),
         ({"refresh_ratio": -0.1}, "refresh_ratio"),
+        ({"refresh_every": 0}, "refresh_every"),
     ],
 )
 def test_subiteration_acceleration_rejections(kwargs, match):
