@@ -28,9 +28,10 @@ def _rows(path: Path) -> list[dict[str, str]]:
 
 def test_restart_equals_uninterrupted(tmp_path):
     """To round-off (the issue asks 1e-10): the checkpoint at step 2 is also where the
-    uninterrupted run re-factorises its frozen operators (refresh_every = 4 in the
-    case), as the restarted one must; without that the runs differ by 7e-12."""
-    case = load_case(builtin_case_files()["falling-ball-case1"], COARSE + ["time.end=0.0008"])
+    uninterrupted run re-factorises its frozen operators (kept over 4 steps here), as
+    the restarted one must; without that the runs differ by 7e-12."""
+    case = load_case(builtin_case_files()["falling-ball-case1"],
+                     COARSE + ["time.end=0.0008", "subiterations.refresh_every=4"])  # fmt: skip
     full = run(case, tmp_path / "full", quiet=True)
     assert full.steps == 4
     part = tmp_path / "part"
