@@ -562,6 +562,13 @@ class FSIProblem:
         for solver in (*self.solvers(), self.proj_solver):
             solver.destroy()
 
+    def use_frozen_operators(self, flag: bool) -> None:
+        """Switch the sub-problem solvers between frozen operators and exact sweeps
+        (the scheme retries a failed frozen step with exact sweeps)."""
+        for solver in self.solvers():
+            solver.frozen = flag and self.frozen_operators and solver.R is not None
+            solver.refresh()
+
     def refresh_operators(self) -> None:
         """Re-assemble and re-factorise every sub-problem at the next sweep (frozen operators)."""
         self._operator_age = 0

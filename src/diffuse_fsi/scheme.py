@@ -185,7 +185,8 @@ def time_steps(
 
     A step whose sub-iterations do not converge raises :class:`SubIterationError`,
     or, with ``control.cut_steps``, is retried with Δt/2 (up to ``max_cuts``
-    times). The step controller then (``control.grow_after = 0``) returns to
+    times). With frozen operators the failed step is first retried once at the same
+    Δt with exact sweeps (if the problem offers ``use_frozen_operators``). The step controller then (``control.grow_after = 0``) returns to
     ``dt`` at the next step, or (``grow_after = K > 0``) keeps the cut step and
     doubles it after K consecutive steps converging in at most
     ``control.grow_iterations`` sweeps, never beyond ``dt``. The last step is
@@ -200,18 +201,31 @@ def time_steps(
     tiny = 1e-9 * dt
     current = dt if dt_start is None else min(dt_start, dt)
     easy = easy_start
+    # with frozen operators, a failed attempt is retried once with exact sweeps
+    # (problem.use_frozen_operators(False)) before Δt is cut
+    fallback = getattr(problem, "use_frozen_operators", None) if control.operators == "frozen" else None
     while t < t_end - tiny:
         step_dt = min(current, t_end - t)
         cuts = 0
+        exact_retry = False
         while True:
             problem.prepare_step(t, step_dt)
             result = fixed_point(problem, control)
             if result.accepted:
                 break
+            if fallback is not None and not exact_retry:
+                # frozen operators failed: retry this Δt with exact sweeps before cutting
+                exact_retry = True
+                fallback(False)
+                continue
             if not control.cut_steps or cuts >= control.max_cuts:
+                if exact_retry:
+                    fallback(True)  # type: ignore[misc]
                 raise SubIterationError(n + 1, t, step_dt, result)
             cuts += 1
             step_dt *= 0.5
+        if exact_retry:
+            fallback(True)  # type: ignore[misc]
         problem.finish_step()
         t += step_dt
         n += 1

@@ -481,3 +481,34 @@ def test_frozen_operators_refresh_on_slow_sweeps(rate, expected):
     plain.prepare_step(0.0, 0.5)
     fixed_point(plain, SubIterationControl(tol=1e-10, max_iter=200, stall_tol=0.0))
     assert plain.refreshes == []
+
+
+class FrozenFake(FakeProblem):
+    """Frozen sweeps that fail (rate 1.5) and exact sweeps that converge (rate 0.1)."""
+
+    def __init__(self) -> None:
+        self.frozen = True
+        super().__init__(lambda dt: {"phi": 0.1 if not self.frozen else 1.5})
+        self.switches: list[bool] = []
+
+    def use_frozen_operators(self, flag: bool) -> None:
+        self.frozen = flag
+        self.switches.append(flag)
+
+    def refresh_operators(self) -> None:
+        pass
+
+
+def test_failed_frozen_step_is_retried_exactly_before_a_cut():
+    """A step whose frozen sweeps diverge is retried once at the same Δt with exact
+    sweeps (no cut), and frozen operators are restored for the next step."""
+    fake = FrozenFake()
+    control = SubIterationControl(tol=1e-8, max_iter=20, cut_steps=True, operators="frozen")
+    infos = list(time_steps(fake, dt=0.5, t_end=1.0, control=control))
+    assert [i.cuts for i in infos] == [0, 0]
+    assert [dt for _, dt in fake.prepared] == [0.5, 0.5, 0.5, 0.5]  # each step: frozen, then exact
+    assert fake.switches == [False, True, False, True]
+    # without frozen operators there is no retry: the failure cuts the step
+    plain = FrozenFake()
+    with pytest.raises(SubIterationError):
+        list(time_steps(plain, dt=0.5, t_end=1.0, control=SubIterationControl(tol=1e-8, max_iter=20)))
