@@ -127,7 +127,11 @@ class Checkpoint:
             for key in ("n", "nm1"):
                 arr = data[f"{group}_{key}"]
                 if arr.shape != levels[key].x.array.shape:
-                    raise ValueError("checkpoint does not match this mesh (was the case changed?)")
+                    raise ValueError(
+                        f"checkpoint in {self.dir} does not match this mesh ({group} level {key}: "
+                        f"{arr.shape[0]} values, the mesh has {levels[key].x.array.shape[0]}): was the "
+                        "case changed, or was the checkpoint written by a version that meshed differently?"
+                    )
                 levels[key].x.array[:] = arr
         meta = json.loads(str(data["meta"]))
         problem.dt_prev = meta["dt_prev"]

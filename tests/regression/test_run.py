@@ -100,3 +100,13 @@ def test_run_under_mpi_matches_serial(tmp_path, mpi_runner):
         assert rp["subiterations"] == rs["subiterations"]
         for key in ("mass", "centroid_y", "velocity_y", "kinetic_energy", "gap_bottom", "interface_energy"):
             assert float(rp[key]) == pytest.approx(float(rs[key]), rel=1e-10, abs=1e-14), key
+
+
+def test_restart_on_a_changed_mesh_is_refused(tmp_path):
+    """A checkpoint is per mesh: restarting it with another resolution names the mismatch."""
+    case = load_case(builtin_case_files()["falling-ball-case1"], COARSE + ["time.end=0.0004"])
+    run(case, tmp_path / "r", quiet=True)
+    finer = load_case(builtin_case_files()["falling-ball-case1"],
+                      COARSE + ["time.end=0.0008", "domain.cells=[14, 14]"])  # fmt: skip
+    with pytest.raises(ValueError, match="does not match this mesh"):
+        run(finer, tmp_path / "r", restart=True, quiet=True)
