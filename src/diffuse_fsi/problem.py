@@ -127,6 +127,7 @@ class FSIProblem:
         # steps since the frozen operators were factorised, and the Δt they were made with
         self._operator_age = 0
         self._operator_dt: float | None = None
+        self._dt: float | None = None  # Δt of the step being prepared
         self.stabilisation = stabilisation
         self.comm = mesh.comm
         self.physics = physics
@@ -566,13 +567,13 @@ class FSIProblem:
         """Switch the sub-problem solvers between frozen operators and exact sweeps
         (the scheme retries a failed frozen step with exact sweeps)."""
         for solver in self.solvers():
-            solver.frozen = flag and self.frozen_operators and solver.R is not None
+            solver.frozen = flag and solver.R is not None  # R: built for frozen operators
             solver.refresh()
 
     def refresh_operators(self) -> None:
         """Re-assemble and re-factorise every sub-problem at the next sweep (frozen operators)."""
         self._operator_age = 0
-        self._operator_dt = getattr(self, "_dt", None)
+        self._operator_dt = self._dt
         for solver in self.solvers():
             solver.refresh()
 

@@ -125,14 +125,10 @@ def adapted_mesh(case: Any, points: np.ndarray, comm: MPI.Comm) -> Any:
 class _Interpolator:
     """Non-matching interpolation from ``V_from`` to ``V_to`` (another mesh); the
     point ownership data (the expensive part: locating the nodes of V_to in the old
-    mesh) is computed once and reused for every time level, and for every target
-    space with the same interpolation points (P2 φ, m and v; P1 p and B): pass the
-    interpolator made for one of them as ``like``."""
+    mesh) is computed once and reused for every time level (and, in :func:`transfer`,
+    for every target space with the same interpolation points)."""
 
-    def __init__(self, V_to: fem.FunctionSpace, V_from: fem.FunctionSpace, like: "_Interpolator | None" = None) -> None:
-        if like is not None:
-            self.cells, self.data = like.cells, like.data
-            return
+    def __init__(self, V_to: fem.FunctionSpace, V_from: fem.FunctionSpace) -> None:
         tdim = V_to.mesh.topology.dim
         imap = V_to.mesh.topology.index_map(tdim)
         self.cells = np.arange(imap.size_local + imap.num_ghosts, dtype=np.int32)
@@ -141,11 +137,6 @@ class _Interpolator:
     def __call__(self, dst: fem.Function, src: fem.Function) -> None:
         dst.interpolate_nonmatching(src, self.cells, self.data)
         dst.x.scatter_forward()
-
-
-def _same_points(V: fem.FunctionSpace, W: fem.FunctionSpace) -> bool:
-    a, b = V.element.interpolation_points, W.element.interpolation_points
-    return a.shape == b.shape and bool(np.array_equal(a, b))
 
 
 def transfer(old: Any, new: Any) -> dict[str, float]:
@@ -157,13 +148,14 @@ def transfer(old: Any, new: Any) -> dict[str, float]:
     # (mixed group, dof map of the sub-field, collapsed space of the sub-field)
     fields = [("ch", "map_phi", "V_phi"), ("ch", "map_m", "V_m"), ("ns", "map_v", "V_v"), ("ns", "map_p", "V_p")]
     defects = {}
-    made: list[tuple[fem.FunctionSpace, _Interpolator]] = []
+    # one set-up per set of interpolation points (P2: φ, m, v; P1: p, B), all on the old mesh
+    made: dict[bytes, _Interpolator] = {}
 
     def interpolator(V_to: fem.FunctionSpace, V_from: fem.FunctionSpace) -> _Interpolator:
-        like = next((ip for W, ip in made if _same_points(W, V_to)), None)
-        ip = _Interpolator(V_to, V_from, like)
-        made.append((V_to, ip))
-        return ip
+        key = V_to.element.interpolation_points.tobytes()
+        if key not in made:
+            made[key] = _Interpolator(V_to, V_from)
+        return made[key]
 
     for group, map_name, space in fields:
         interpolate = interpolator(getattr(new, space), getattr(old, space))

@@ -106,8 +106,7 @@ class Checkpoint:
         # a restart from here factorises its operators afresh; so does the run that
         # goes on, so that both continue identically (frozen operators reused over
         # several steps, subiterations.refresh_every)
-        if hasattr(problem, "refresh_operators"):
-            problem.refresh_operators()
+        problem.refresh_operators()
 
     def load_points(self) -> np.ndarray | None:
         """The interface points of the checkpointed mesh (None: the case's own mesh)."""

@@ -208,24 +208,24 @@ def time_steps(
         step_dt = min(current, t_end - t)
         cuts = 0
         exact_retry = False
-        while True:
-            problem.prepare_step(t, step_dt)
-            result = fixed_point(problem, control)
-            if result.accepted:
-                break
-            if fallback is not None and not exact_retry:
-                # frozen operators failed: retry this Δt with exact sweeps before cutting
-                exact_retry = True
-                fallback(False)
-                continue
-            if not control.cut_steps or cuts >= control.max_cuts:
-                if exact_retry:
-                    fallback(True)  # type: ignore[misc]
-                raise SubIterationError(n + 1, t, step_dt, result)
-            cuts += 1
-            step_dt *= 0.5
-        if exact_retry:
-            fallback(True)  # type: ignore[misc]
+        try:
+            while True:
+                problem.prepare_step(t, step_dt)
+                result = fixed_point(problem, control)
+                if result.accepted:
+                    break
+                if fallback is not None and not exact_retry:
+                    # frozen operators failed: retry this Δt with exact sweeps before cutting
+                    exact_retry = True
+                    fallback(False)
+                    continue
+                if not control.cut_steps or cuts >= control.max_cuts:
+                    raise SubIterationError(n + 1, t, step_dt, result)
+                cuts += 1
+                step_dt *= 0.5
+        finally:
+            if exact_retry:
+                fallback(True)  # type: ignore[misc]
         problem.finish_step()
         t += step_dt
         n += 1

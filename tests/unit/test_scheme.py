@@ -483,7 +483,7 @@ def test_frozen_operators_refresh_on_slow_sweeps(rate, expected):
     assert plain.refreshes == []
 
 
-class FrozenFake(FakeProblem):
+class FrozenFake(RefreshingProblem):
     """Frozen sweeps that fail (rate 1.5) and exact sweeps that converge (rate 0.1)."""
 
     def __init__(self) -> None:
@@ -494,9 +494,6 @@ class FrozenFake(FakeProblem):
     def use_frozen_operators(self, flag: bool) -> None:
         self.frozen = flag
         self.switches.append(flag)
-
-    def refresh_operators(self) -> None:
-        pass
 
 
 def test_failed_frozen_step_is_retried_exactly_before_a_cut():
