@@ -16,6 +16,13 @@ factors of A₀. A sweep then costs a vector assembly and a triangular solve ins
 of a matrix assembly and a factorisation. The fixed point of the sub-iteration is
 unchanged: when the increments u_{κ+1} − u_κ = A₀⁻¹ r vanish, so does the residual of
 every sub-problem.
+
+With ``row_swap = (a, b)`` the KSP solves the row-permuted system Π A u = Π b, where
+row a_i of Π A is −(row b_i of A) and row b_i is row a_i (Π is a signed permutation,
+built once). For Cahn–Hilliard with a = the m-dofs and b = the φ-dofs of the same
+nodes (away from Dirichlet dofs), this puts the mass matrices of (m4) and (m3) on the
+diagonal blocks, so that a fieldsplit/Schur preconditioner sees a mass-dominated
+system (see :func:`paired_rows`). The solution is unchanged (columns are not permuted).
 """
 
 from __future__ import annotations
@@ -64,6 +71,7 @@ class LinearSolver:
         timer: PhaseTimer | None = None,
         jit_options: dict[str, Any] | None = None,
         frozen: bool = False,
+        row_swap: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> None:
         self.name = name
         self.u = u
@@ -127,6 +135,12 @@ class LinearSolver:
             opts[self.prefix + key] = value
         self.ksp = PETSc.KSP().create(comm)
         self.ksp.setOptionsPrefix(self.prefix)
+        self.Pi = self.PiA = self.rhs = None
+        if row_swap is not None:
+            if nullspace_dofs is not None:
+                raise ValueError(f"{name}: row_swap with a null space is not supported")
+            self.Pi = _signed_swap(self.b, *row_swap)
+            self.rhs = self.b.duplicate()
         self.ksp.setOperators(self.A, self.P if self.P is not None else self.A)
         if options.get("pc_type") == "fieldsplit" and fields:
             start = self.A.getOwnershipRange()[0]
@@ -174,6 +188,11 @@ class LinearSolver:
                     self.A.copy(self.P, structure=PETSc.Mat.Structure.SAME_NONZERO_PATTERN)
                 self.P.assemble()
                 self.P.zeroRowsColumns(self._pin, diag=1.0)
+            if self.Pi is not None:
+                first = self.PiA is None
+                self.PiA = self.Pi.matMult(self.A, result=self.PiA)
+                if first:
+                    self.ksp.setOperators(self.PiA)
             with self.b.localForm() as loc:
                 loc.set(0.0)
             fem_petsc.assemble_vector(self.b, self.L)
@@ -203,6 +222,9 @@ class LinearSolver:
 
     def _ksp_solve(self, rhs: PETSc.Vec, what: str) -> None:
         with self.timer(self.name, "solve"):
+            if self.Pi is not None:
+                self.Pi.mult(rhs, self.rhs)
+                rhs = self.rhs
             self.ksp.solve(rhs, self.x)
         reason = self.ksp.getConvergedReason()
         if reason < 0:
@@ -231,6 +253,49 @@ class LinearSolver:
         return self.u
 
     def destroy(self) -> None:
-        for obj in (self.ksp, self.A, self.P, self.b, self.x, self.b_step, self.nullspace):
+        for obj in (self.ksp, self.A, self.P, self.b, self.x, self.b_step, self.nullspace, self.Pi, self.PiA, self.rhs):
             if obj is not None:
                 obj.destroy()
+
+
+def paired_rows(
+    map_a: np.ndarray, map_b: np.ndarray, n_owned: int, bcs: Sequence[fem.DirichletBC] = ()
+) -> tuple[np.ndarray, np.ndarray]:
+    """The owned dof pairs (a_i, b_i) of two collapsed sub-spaces of one element type
+    (the same node), without the nodes where either dof carries a Dirichlet
+    condition: the ``row_swap`` of :class:`LinearSolver`.
+
+    For Cahn–Hilliard (a = m, b = φ) the swapped system has the blocks::
+
+        m-rows   (−(m4)):  M m − (γε K + (γ/ε) W″ M) φ
+        φ-rows   ((m3)):   (M/τ + C(v)) φ + K_M m
+
+    so both diagonal blocks are mass-like, and the Schur complement on φ is
+    M/τ + C + K_M M⁻¹ (γε K + (γ/ε) W″ M), mass-dominated when M γ ε τ / h⁴ and
+    M γ τ / (ε h²) are small. Dirichlet rows (φ = 1 on a wall) stay where they are,
+    with their partners: the identity row belongs to the φ-block.
+    """
+    owned = map_a < n_owned
+    if not np.array_equal(owned, map_b < n_owned):
+        raise ValueError("paired dofs of one node are owned by different ranks")
+    a, b = map_a[owned], map_b[owned]
+    fixed = np.zeros(n_owned, dtype=bool)
+    for bc in bcs:
+        dofs = bc.dof_indices()[0]
+        fixed[dofs[dofs < n_owned]] = True
+    keep = ~(fixed[a] | fixed[b])
+    return a[keep], b[keep]
+
+
+def _signed_swap(like: PETSc.Vec, a: np.ndarray, b: np.ndarray) -> PETSc.Mat:
+    """Π with (Π A) row a_i = −(A row b_i), row b_i = A row a_i, other rows kept."""
+    n = like.getLocalSize()
+    start = like.getOwnershipRange()[0]
+    cols = np.arange(n, dtype=PETSc.IntType)
+    vals = np.ones(n, dtype=PETSc.ScalarType)
+    cols[a], cols[b] = b, a
+    vals[a] = -1.0
+    indptr = np.arange(n + 1, dtype=PETSc.IntType)
+    Pi = PETSc.Mat().createAIJ(((n, None), (n, None)), csr=(indptr, cols + start, vals), comm=like.getComm())
+    Pi.assemble()
+    return Pi

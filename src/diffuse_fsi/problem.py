@@ -32,7 +32,7 @@ from diffuse_fsi.forms import (
     elastic_tensor_residual,
     navier_stokes_residual,
 )
-from diffuse_fsi.linalg import LinearSolver
+from diffuse_fsi.linalg import LinearSolver, paired_rows
 from diffuse_fsi.materials import MaterialLaws
 from diffuse_fsi.forms.cahn_hilliard import phase_strong_residual
 from diffuse_fsi.forms.elastic_tensor import elastic_tensor_strong_residual
@@ -319,11 +319,18 @@ class FSIProblem:
                 gamma=self.gamma, eps=self.eps,
                 B_lagged=exact["B"] if trace_term else None, dx=dx_exact,
             )  # fmt: skip
+        ch_opts = self._opts("cahn_hilliard")
+        # swap_rows: (m4) and (m3) rows exchanged node-wise, so that the diagonal blocks
+        # are mass matrices (for fieldsplit/Schur preconditioners; linalg.paired_rows)
+        row_swap = None
+        if ch_opts.pop("swap_rows", False):
+            n_owned = self.W_ch.dofmap.index_map.size_local * self.W_ch.dofmap.index_map_bs
+            row_swap = paired_rows(self.map_m, self.map_phi, n_owned, self.bcs_ch)
         self.ch_solver = LinearSolver(
             "cahn_hilliard", ufl.lhs(F), ufl.rhs(F), self.ch["new"], self.bcs_ch,
-            L_step=L_step, petsc_options=self._opts("cahn_hilliard"),
+            L_step=L_step, petsc_options=ch_opts,
             fields=[("phi", self.map_phi), ("m", self.map_m)], timer=self.timer,
-            frozen=self.frozen_operators,
+            frozen=self.frozen_operators, row_swap=row_swap,
         )  # fmt: skip
 
         # --- transport of B (m5) -------------------------------------------

@@ -69,3 +69,62 @@ def test_exact_solver_never_corrects(frozen):
     for _ in range(3):
         solver.solve()
     assert solver.counts["exact"] == (1 if frozen else 3)
+
+
+def _ch_problem(extra=()):
+    """A coarse falling-ball Case 1 problem (φ = 1 on every wall), after one step."""
+    from diffuse_fsi.cases import build_problem, load_builtin_or_file
+    from diffuse_fsi.scheme import time_steps
+
+    case = load_builtin_or_file(
+        "falling-ball-case1", ["domain.cells=[12,12]", "physics.eps=0.09", "mesh.band_h=0.0", "mesh.remesh_every=0",
+                               "time.dt=1e-3", *extra])  # fmt: skip
+    problem = build_problem(case, MPI.COMM_WORLD)
+    for _ in time_steps(problem, dt=case.time.dt, t_end=1.5 * case.time.dt, control=case.subiterations):
+        pass
+    return problem
+
+
+SWAPPED_SCHUR = [
+    "solvers.cahn_hilliard.swap_rows=true", "solvers.cahn_hilliard.ksp_type=fgmres",
+    "solvers.cahn_hilliard.ksp_rtol=1e-13", "solvers.cahn_hilliard.ksp_atol=1e-30",
+    "solvers.cahn_hilliard.ksp_max_it=300", "solvers.cahn_hilliard.pc_type=fieldsplit",
+    "solvers.cahn_hilliard.pc_fieldsplit_type=schur", "solvers.cahn_hilliard.pc_fieldsplit_schur_fact_type=full",
+    "solvers.cahn_hilliard.pc_fieldsplit_schur_precondition=selfp",
+    "solvers.cahn_hilliard.fieldsplit_m_ksp_type=preonly", "solvers.cahn_hilliard.fieldsplit_m_pc_type=jacobi",
+    "solvers.cahn_hilliard.fieldsplit_phi_ksp_type=preonly", "solvers.cahn_hilliard.fieldsplit_phi_pc_type=bjacobi",
+    "solvers.cahn_hilliard.fieldsplit_phi_sub_pc_type=ilu",
+]  # fmt: skip
+
+
+def test_paired_rows_are_one_node_and_skip_dirichlet_dofs():
+    from diffuse_fsi.linalg import paired_rows
+
+    problem = _ch_problem()
+    W = problem.W_ch
+    n_owned = W.dofmap.index_map.size_local * W.dofmap.index_map_bs
+    a, b = paired_rows(problem.map_m, problem.map_phi, n_owned, problem.bcs_ch)
+    # the collapsed index of each W dof, then its coordinates: m and φ dofs of one node
+    where_m = {int(w): i for i, w in enumerate(problem.map_m)}
+    where_phi = {int(w): i for i, w in enumerate(problem.map_phi)}
+    Xm = problem.V_m.tabulate_dof_coordinates()[[where_m[int(w)] for w in a]]
+    Xphi = problem.V_phi.tabulate_dof_coordinates()[[where_phi[int(w)] for w in b]]
+    np.testing.assert_array_equal(Xm, Xphi)
+    fixed = np.unique(np.concatenate([bc.dof_indices()[0] for bc in problem.bcs_ch]))  # walls share corners
+    assert fixed.size > 0 and not np.isin(b, fixed).any() and not np.isin(a, fixed).any()
+    owned_nodes = int(np.count_nonzero(problem.map_phi < n_owned))
+    # every owned node is paired except the wall nodes of φ = 1
+    assert a.size == owned_nodes - int(np.count_nonzero(fixed < n_owned))
+
+
+def test_swapped_rows_with_a_schur_fieldsplit_solve_cahn_hilliard():
+    """(m4)/(m3) rows swapped node-wise: FGMRES + Schur fieldsplit (Jacobi on the m mass
+    block, ILU on selfp) reproduces the MUMPS step to 1e-9 in a few dozen iterations;
+    on the unswapped system the same preconditioner has no mass on its m block."""
+    direct = _ch_problem()
+    swapped = _ch_problem(SWAPPED_SCHUR)
+    assert swapped.ch_solver.Pi is not None and direct.ch_solver.Pi is None
+    assert 0 < swapped.ch_solver.iterations < 100
+    ref = direct.ch["n"].x.array
+    err = np.linalg.norm(swapped.ch["n"].x.array - ref) / np.linalg.norm(ref)
+    assert err < 1e-9, err

@@ -73,8 +73,9 @@ def test_falling_sphere_3d():
 
 def test_iterative_solver_path_matches_direct_on_the_3d_sphere(tmp_path):
     """The shipped 3D case (tiny preset): Navier–Stokes by FGMRES + fieldsplit/Schur
-    (GAMG, Jacobi on selfp) and B by GMRES + block-Jacobi ILU give the direct (MUMPS)
-    time series to 1e-8 (measured 8e-11 in the velocity)."""
+    (GAMG, Jacobi on selfp), B by GMRES + block-Jacobi ILU and Cahn–Hilliard by FGMRES
+    on the row-swapped system + fieldsplit/Schur give the direct (MUMPS) time series
+    to 1e-8 (measured 8e-11 in the velocity)."""
     import csv
 
     from diffuse_fsi.cases import builtin_case_files
@@ -84,8 +85,10 @@ def test_iterative_solver_path_matches_direct_on_the_3d_sphere(tmp_path):
     path = builtin_case_files()["falling-sphere-3d"]
     iterative = load_case(path, ["output.figures=false"], preset="tiny")
     assert iterative.solvers.navier_stokes["pc_type"] == "fieldsplit"
-    direct = load_case(path, ["output.figures=false", 'solvers.navier_stokes={pc_type="lu", ksp_type="preonly"}',
-                              'solvers.elastic_tensor={pc_type="lu", ksp_type="preonly"}'], preset="tiny")  # fmt: skip
+    assert iterative.solvers.cahn_hilliard["swap_rows"] is True
+    lu = '{pc_type="lu", ksp_type="preonly"}'
+    direct = load_case(path, ["output.figures=false"] + [f"solvers.{s}={lu}" for s in ("navier_stokes", "elastic_tensor", "cahn_hilliard")],
+                       preset="tiny")  # fmt: skip
     rows = {}
     for label, case in (("iterative", iterative), ("direct", direct)):
         run(case, tmp_path / label, quiet=True)
@@ -97,3 +100,40 @@ def test_iterative_solver_path_matches_direct_on_the_3d_sphere(tmp_path):
         for key in ("velocity_z", "kinetic_energy", "centroid_z", "mass"):
             assert float(ri[key]) == pytest.approx(float(rd[key]), rel=1e-8, abs=1e-14), key
     assert float(rows["iterative"][-1]["velocity_z"]) < 0.0
+
+
+MPI_SPHERE = """
+from mpi4py import MPI
+import csv, json
+from diffuse_fsi.cases import builtin_case_files
+from diffuse_fsi.config import load_case
+from diffuse_fsi.runner import run
+case = load_case(builtin_case_files()["falling-sphere-3d"], ["output.figures=false"], preset="tiny")
+run(case, OUT, quiet=True)
+if MPI.COMM_WORLD.rank == 0:
+    print(json.dumps(list(csv.DictReader(open(OUT + "/timeseries.csv")))))
+"""
+
+
+@pytest.mark.mpi
+def test_iterative_3d_sphere_on_two_ranks_matches_serial_direct(tmp_path, mpi_runner):
+    """The fully iterative 3D case on 2 ranks (block-Jacobi ILU and GAMG now split
+    across ranks) gives the serial MUMPS time series to 1e-8."""
+    import csv
+
+    from diffuse_fsi.cases import builtin_case_files
+    from diffuse_fsi.config import load_case
+    from diffuse_fsi.runner import run
+
+    lu = '{pc_type="lu", ksp_type="preonly"}'
+    direct = load_case(builtin_case_files()["falling-sphere-3d"], ["output.figures=false"]
+                       + [f"solvers.{s}={lu}" for s in ("navier_stokes", "elastic_tensor", "cahn_hilliard")], preset="tiny")  # fmt: skip
+    run(direct, tmp_path / "direct", quiet=True)
+    with open(tmp_path / "direct" / "timeseries.csv", newline="") as fh:
+        serial = list(csv.DictReader(fh))
+    parallel = mpi_runner(f"OUT = {str(tmp_path / 'mpi')!r}\n" + MPI_SPHERE)
+    assert len(parallel) == len(serial) == 3
+    for rp, rs in zip(parallel, serial):
+        assert rp["status"] == "converged"
+        for key in ("velocity_z", "kinetic_energy", "centroid_z", "mass"):
+            assert float(rp[key]) == pytest.approx(float(rs[key]), rel=1e-8, abs=1e-14), key
