@@ -116,8 +116,12 @@ class Wall:
 
 @dataclass(frozen=True)
 class Time:
+    """``cfl > 0`` caps each step at ``cfl · min_K h_K / |vⁿ(x_K)|`` (cell sizes and
+    midpoint speeds, :meth:`FSIProblem.convective_dt`); ``dt`` stays the largest step."""
+
     dt: float = 1e-3
     end: float = 0.1
+    cfl: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -329,6 +333,8 @@ def validate(case: Case) -> Case:
         raise ConfigError(f"time.dt must be > 0, got {t.dt!r}")
     if not (t.end > 0 and math.isfinite(t.end)):
         raise ConfigError(f"time.end must be > 0, got {t.end!r}")
+    if not (t.cfl >= 0 and math.isfinite(t.cfl)):
+        raise ConfigError(f"time.cfl must be >= 0 (0: off), got {t.cfl!r}")
     for i, body in enumerate(case.bodies):
         key = f"bodies[{i}]"
         if body.shape not in ("circle", "sphere", "ellipse", "ellipsoid"):

@@ -17,6 +17,7 @@ name        space                         levels held
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any, Callable, Sequence
 
@@ -128,6 +129,7 @@ class FSIProblem:
         self._operator_age = 0
         self._operator_dt: float | None = None
         self._dt: float | None = None  # Δt of the step being prepared
+        self._cfl_data: tuple[np.ndarray, fem.Function] | None = None  # cell sizes, midpoint velocity (time.cfl)
         self.stabilisation = stabilisation
         self.comm = mesh.comm
         self.physics = physics
@@ -735,6 +737,21 @@ class FSIProblem:
             c = (self.mass_target - self.mass(key)) / integral
             self.ch[key].x.array[self.map_phi] += c * w
             return c
+
+    def convective_dt(self, cfl: float) -> float:
+        """The Courant step ``cfl · min_K h_K / |vⁿ(x_K)|`` (cell diameter, speed at the
+        cell midpoint; ∞ at rest). The same on every rank."""
+        if self._cfl_data is None:
+            tdim = self.mesh.topology.dim
+            n_cells = self.mesh.topology.index_map(tdim).size_local
+            h = self.mesh.h(tdim, np.arange(n_cells, dtype=np.int32))
+            v_mid = fem.Function(fem.functionspace(self.mesh, ("DG", 0, (self.dim,))))
+            self._cfl_data = (h, v_mid)
+        h, v_mid = self._cfl_data
+        v_mid.interpolate(self.ns["n"].sub(0))
+        speed = np.linalg.norm(v_mid.x.array.reshape(-1, self.dim)[: h.size], axis=1)
+        rate = float(self.comm.allreduce(float(np.max(speed / h, initial=0.0)), op=MPI.MAX))
+        return cfl / rate if rate > 0.0 else math.inf
 
     # --- views -------------------------------------------------------------
     def mass(self, key: str = "n") -> float:

@@ -280,6 +280,8 @@ def run(
         bar = tqdm(total=max(int(round((t_end - t0) / case.time.dt)), 0), unit="step", desc=case.case.name)
     step, t = step0, t0
     stopped = False
+    # the Courant cap (time.cfl); reads the current problem, which a remesh replaces
+    cfl_limit = (lambda: problem.convective_dt(case.time.cfl)) if case.time.cfl > 0 else None
     try:
         while True:
             remesh_now = False
@@ -290,7 +292,8 @@ def run(
                 driver = MonolithicProblem(problem)
             for info in time_steps(driver, dt=case.time.dt, t_end=t_end, t0=t, step0=step,
                                    control=case.subiterations, should_stop=stopper,
-                                   dt_start=controller[0], easy_start=controller[1]):  # fmt: skip
+                                   dt_start=controller[0], easy_start=controller[1],
+                                   dt_limit=cfl_limit):  # fmt: skip
                 step, t, controller = info.step, info.t, (info.next_dt, info.easy_steps)
                 iters.append(info.subiterations)
                 row = {"step": info.step, "t": info.t, "dt": info.dt, "subiterations": info.subiterations,

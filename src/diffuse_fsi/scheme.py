@@ -180,6 +180,7 @@ def time_steps(
     should_stop: Callable[[], bool] | None = None,
     dt_start: float | None = None,
     easy_start: int = 0,
+    dt_limit: Callable[[], float] | None = None,
 ) -> Iterator[StepInfo]:
     """Advance from ``t0`` to ``t_end`` with steps ``dt``; yield after each step.
 
@@ -193,6 +194,8 @@ def time_steps(
     shortened to land on ``t_end``. ``should_stop`` is polled after each step.
     ``dt_start`` (default ``dt``) and ``easy_start`` are the controller's state to
     begin with (a restart continues with ``next_dt`` and ``easy_steps`` of the last step).
+    ``dt_limit`` (a Courant condition, say) is polled before each step and caps it
+    without changing the controller's state.
     """
     if dt <= 0:
         raise ValueError(f"dt must be > 0, got {dt!r}")
@@ -205,7 +208,7 @@ def time_steps(
     # (problem.use_frozen_operators(False)) before Δt is cut
     fallback = getattr(problem, "use_frozen_operators", None) if control.operators == "frozen" else None
     while t < t_end - tiny:
-        step_dt = min(current, t_end - t)
+        step_dt = min(current, t_end - t) if dt_limit is None else min(current, dt_limit(), t_end - t)
         cuts = 0
         exact_retry = False
         try:

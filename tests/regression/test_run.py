@@ -110,3 +110,27 @@ def test_restart_on_a_changed_mesh_is_refused(tmp_path):
                       COARSE + ["time.end=0.0008", "domain.cells=[14, 14]"])  # fmt: skip
     with pytest.raises(ValueError, match="does not match this mesh"):
         run(finer, tmp_path / "r", restart=True, quiet=True)
+
+
+def test_courant_cap_limits_the_step(tmp_path):
+    """time.cfl: each step is min(time.dt, cfl · min_K h_K/|vⁿ(x_K)|) of the state
+    before it; the first step (at rest) takes time.dt. On the 12 × 12 mesh (h_K = √2/12)
+    a cap of 1e-4 holds the step below 2e-4 as soon as the ball moves."""
+    import math
+
+    from diffuse_fsi.cases import build_problem
+
+    case = load_case(builtin_case_files()["falling-ball-case1"], COARSE + ["time.end=0.0012", "time.cfl=1e-4"])
+    run(case, tmp_path / "cfl", quiet=True)
+    rows = _rows(tmp_path / "cfl" / "timeseries.csv")
+    dts = [float(r["dt"]) for r in rows]
+    assert dts[0] == pytest.approx(2e-4)
+    assert all(d < 2e-4 for d in dts[1:]) and len(dts) > 6
+    assert float(rows[-1]["t"]) == pytest.approx(0.0012, abs=1e-14)
+    # the cap of one state, computed by hand: a uniform velocity (3, -4) of speed 5
+    problem = build_problem(case)
+    v = problem.ns["n"].x.array
+    v[problem.map_v.reshape(-1, 2)[:, 0]] = 3.0
+    v[problem.map_v.reshape(-1, 2)[:, 1]] = -4.0
+    h = math.sqrt(2.0) / 12.0
+    assert problem.convective_dt(0.5) == pytest.approx(0.5 * h / 5.0, rel=1e-12)

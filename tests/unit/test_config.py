@@ -44,6 +44,7 @@ def test_precedence_defaults_file_set():
         ("physics.mu_F=\"false\"", "physics.mu_F"),
         ("time.dt=0.0", "time.dt"),
         ("time.dt=-1e-4", "time.dt"),
+        ("time.cfl=-0.5", "time.cfl"),
         ("domain.cells=[0, 4]", "domain.cells"),
         ("domain.diagonal=\"zigzag\"", "domain.diagonal"),
         ("domain.upper=[1.0]", "domain.upper"),

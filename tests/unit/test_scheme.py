@@ -349,6 +349,18 @@ def test_restart_offsets_and_should_stop():
     assert fake.finished == 2
 
 
+def test_dt_limit_caps_steps_without_changing_the_controller():
+    """A Courant cap polled before each step: steps follow min(dt, limit); when the
+    cap lifts, the step returns to dt at once (no growth phase)."""
+    fake = FakeProblem({"v": 0.1})
+    limits = iter([0.05, 0.03, 1.0, 1.0, 1.0])
+    infos = list(time_steps(fake, dt=0.1, t_end=0.28, dt_limit=lambda: next(limits),
+                            control=SubIterationControl(grow_after=3)))  # fmt: skip
+    assert [i.dt for i in infos] == pytest.approx([0.05, 0.03, 0.1, 0.1], abs=1e-15)
+    assert all(i.cuts == 0 and i.next_dt == 0.1 for i in infos)
+    assert infos[-1].t == pytest.approx(0.28, abs=1e-15)
+
+
 @pytest.mark.parametrize("dt", [0.0, -0.1])
 def test_non_positive_dt_is_rejected(dt):
     with pytest.raises(ValueError, match="dt must be > 0"):
