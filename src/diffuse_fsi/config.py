@@ -117,11 +117,13 @@ class Wall:
 @dataclass(frozen=True)
 class Time:
     """``cfl > 0`` caps each step at ``cfl · min_K h_K / |vⁿ(x_K)|`` (cell sizes and
-    midpoint speeds, :meth:`FSIProblem.convective_dt`); ``dt`` stays the largest step."""
+    midpoint speeds, :meth:`FSIProblem.convective_dt`) over the cells of ``cfl_where``:
+    "interface" (|φⁿ(x_K)| < 0.9) or "everywhere"; ``dt`` stays the largest step."""
 
     dt: float = 1e-3
     end: float = 0.1
     cfl: float = 0.0
+    cfl_where: str = "interface"
 
 
 @dataclass(frozen=True)
@@ -335,6 +337,8 @@ def validate(case: Case) -> Case:
         raise ConfigError(f"time.end must be > 0, got {t.end!r}")
     if not (t.cfl >= 0 and math.isfinite(t.cfl)):
         raise ConfigError(f"time.cfl must be >= 0 (0: off), got {t.cfl!r}")
+    if t.cfl_where not in ("interface", "everywhere"):
+        raise ConfigError(f"time.cfl_where must be interface or everywhere, got {t.cfl_where!r}")
     for i, body in enumerate(case.bodies):
         key = f"bodies[{i}]"
         if body.shape not in ("circle", "sphere", "ellipse", "ellipsoid"):

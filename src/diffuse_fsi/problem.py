@@ -129,7 +129,7 @@ class FSIProblem:
         self._operator_age = 0
         self._operator_dt: float | None = None
         self._dt: float | None = None  # Δt of the step being prepared
-        self._cfl_data: tuple[np.ndarray, fem.Function] | None = None  # cell sizes, midpoint velocity (time.cfl)
+        self._cfl_data: tuple[np.ndarray, fem.Function, fem.Function] | None = None  # h_K, v and φ at midpoints (time.cfl)
         self.stabilisation = stabilisation
         self.comm = mesh.comm
         self.physics = physics
@@ -738,19 +738,27 @@ class FSIProblem:
             self.ch[key].x.array[self.map_phi] += c * w
             return c
 
-    def convective_dt(self, cfl: float) -> float:
+    def convective_dt(self, cfl: float, where: str = "everywhere") -> float:
         """The Courant step ``cfl · min_K h_K / |vⁿ(x_K)|`` (cell diameter, speed at the
-        cell midpoint; ∞ at rest). The same on every rank."""
+        cell midpoint; ∞ at rest) over all cells, or (``where = "interface"``) over the
+        cells where the profile is diffuse, |φⁿ(x_K)| < 0.9: the transport that the
+        sub-iterations couple. The same on every rank."""
         if self._cfl_data is None:
             tdim = self.mesh.topology.dim
             n_cells = self.mesh.topology.index_map(tdim).size_local
             h = self.mesh.h(tdim, np.arange(n_cells, dtype=np.int32))
             v_mid = fem.Function(fem.functionspace(self.mesh, ("DG", 0, (self.dim,))))
-            self._cfl_data = (h, v_mid)
-        h, v_mid = self._cfl_data
+            phi_mid = fem.Function(fem.functionspace(self.mesh, ("DG", 0)))
+            self._cfl_data = (h, v_mid, phi_mid)
+        h, v_mid, phi_mid = self._cfl_data
+        cells = slice(0, h.size)
         v_mid.interpolate(self.ns["n"].sub(0))
-        speed = np.linalg.norm(v_mid.x.array.reshape(-1, self.dim)[: h.size], axis=1)
-        rate = float(self.comm.allreduce(float(np.max(speed / h, initial=0.0)), op=MPI.MAX))
+        v_cell = v_mid.x.array.reshape(-1, self.dim)[v_mid.function_space.dofmap.list[cells, 0]]
+        ratio = np.linalg.norm(v_cell, axis=1) / h
+        if where == "interface":
+            phi_mid.interpolate(self.ch["n"].sub(0))
+            ratio = ratio[np.abs(phi_mid.x.array[phi_mid.function_space.dofmap.list[cells, 0]]) < 0.9]
+        rate = float(self.comm.allreduce(float(np.max(ratio, initial=0.0)), op=MPI.MAX))
         return cfl / rate if rate > 0.0 else math.inf
 
     # --- views -------------------------------------------------------------

@@ -281,7 +281,7 @@ def run(
     step, t = step0, t0
     stopped = False
     # the Courant cap (time.cfl); reads the current problem, which a remesh replaces
-    cfl_limit = (lambda: problem.convective_dt(case.time.cfl)) if case.time.cfl > 0 else None
+    cfl_limit = (lambda: problem.convective_dt(case.time.cfl, case.time.cfl_where)) if case.time.cfl > 0 else None
     try:
         while True:
             remesh_now = False

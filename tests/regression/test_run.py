@@ -134,3 +134,12 @@ def test_courant_cap_limits_the_step(tmp_path):
     v[problem.map_v.reshape(-1, 2)[:, 1]] = -4.0
     h = math.sqrt(2.0) / 12.0
     assert problem.convective_dt(0.5) == pytest.approx(0.5 * h / 5.0, rel=1e-12)
+    assert problem.convective_dt(0.5, "interface") == pytest.approx(0.5 * h / 5.0, rel=1e-12)
+    # only the fluid far from the ball moves: the interface cap does not see it
+    # (nodes below y = 0.1: every cell touching them is ≥ 0.3 from the ball, |φ| > 0.97)
+    y = problem.V_v.tabulate_dof_coordinates()[:, 1]  # one row per velocity node
+    far = problem.map_v.reshape(-1, 2)[y < 0.1]
+    v[:] = 0.0
+    v[far[:, 0]] = 10.0
+    assert problem.convective_dt(0.5, "interface") == math.inf
+    assert problem.convective_dt(0.5) == pytest.approx(0.5 * h / 10.0, rel=1e-12)
