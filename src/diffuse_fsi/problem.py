@@ -35,6 +35,7 @@ from diffuse_fsi.forms import (
 )
 from diffuse_fsi.linalg import LinearSolver, paired_rows
 from diffuse_fsi.materials import MaterialLaws
+from diffuse_fsi.mesh import cell_sizes
 from diffuse_fsi.forms.cahn_hilliard import phase_strong_residual
 from diffuse_fsi.forms.elastic_tensor import elastic_tensor_strong_residual
 from diffuse_fsi.forms.navier_stokes import momentum_strong_residual
@@ -744,9 +745,7 @@ class FSIProblem:
         cells where the profile is diffuse, |φⁿ(x_K)| < 0.9: the transport that the
         sub-iterations couple. The same on every rank."""
         if self._cfl_data is None:
-            tdim = self.mesh.topology.dim
-            n_cells = self.mesh.topology.index_map(tdim).size_local
-            h = self.mesh.h(tdim, np.arange(n_cells, dtype=np.int32))
+            h = cell_sizes(self.mesh)  # diameters of the owned cells
             v_mid = fem.Function(fem.functionspace(self.mesh, ("DG", 0, (self.dim,))))
             phi_mid = fem.Function(fem.functionspace(self.mesh, ("DG", 0)))
             self._cfl_data = (h, v_mid, phi_mid)

@@ -80,8 +80,8 @@ def _ch_problem(extra=()):
         "falling-ball-case1", ["domain.cells=[12,12]", "physics.eps=0.09", "mesh.band_h=0.0", "mesh.remesh_every=0",
                                "time.dt=1e-3", *extra])  # fmt: skip
     problem = build_problem(case, MPI.COMM_WORLD)
-    for _ in time_steps(problem, dt=case.time.dt, t_end=1.5 * case.time.dt, control=case.subiterations):
-        pass
+    steps = list(time_steps(problem, dt=case.time.dt, t_end=1.5 * case.time.dt, control=case.subiterations))
+    assert len(steps) == 2 and all(s.status == "converged" for s in steps)
     return problem
 
 
