@@ -239,9 +239,12 @@ class SubIterationControl:
     #: (round-off values) does not read as an O(1) relative change. In the field's
     #: units times sqrt(volume).
     increment_floor: float = 1e-8
-    #: "none" (plain fixed point) or "aitken" (dynamic relaxation of the sweep,
-    #: Irons–Tuck form of Aitken's Δ² on the scaled residual of v, φ, m and B)
+    #: "none" (plain fixed point), "aitken" (dynamic relaxation of the sweep,
+    #: Irons–Tuck form of Aitken's Δ² on the scaled residual of v, φ, m and B) or
+    #: "anderson" (type-II Anderson mixing of the same scaled vectors)
     acceleration: str = "none"
+    #: Anderson: the number of previous sweeps whose differences are mixed
+    anderson_depth: int = 5
     #: relaxation factor of the first sweep with Aitken (1: the plain sweep)
     omega0: float = 1.0
     #: bounds of the Aitken factor
@@ -277,8 +280,12 @@ class SubIterationControl:
             raise ParameterError(f"refresh_every must be >= 1, got {self.refresh_every!r}")
         if not 0.0 <= self.refresh_ratio < 1.0:
             raise ParameterError(f"refresh_ratio must be in [0, 1), got {self.refresh_ratio!r}")
-        if self.acceleration not in ("none", "aitken"):
-            raise ParameterError(f"acceleration must be 'none' or 'aitken', got {self.acceleration!r}")
+        if self.acceleration not in ("none", "aitken", "anderson"):
+            raise ParameterError(
+                f"acceleration must be 'none', 'aitken' or 'anderson', got {self.acceleration!r}"
+            )
+        if self.anderson_depth < 1:
+            raise ParameterError(f"anderson_depth must be >= 1, got {self.anderson_depth!r}")
         if not 0 < self.omega_min <= self.omega0 <= self.omega_max:
             raise ParameterError(
                 "0 < omega_min <= omega0 <= omega_max expected, got "

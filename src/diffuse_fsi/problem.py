@@ -560,6 +560,7 @@ class FSIProblem:
         self._t_n = t_n
         self._dt = dt
         self._set_time(t_n + 0.5 * dt, "half")
+        self._iterate_scales = None  # Anderson's per-field scales, fixed within a step
         if dt != self._operator_dt or self._operator_age >= self.refresh_every:
             self.refresh_operators()
         for solver in self.solvers():
@@ -678,6 +679,30 @@ class FSIProblem:
         for levels, idx in self._relax_blocks:
             new, prev = levels["new"].x.array, levels["prev"].x.array
             new[idx] = prev[idx] + omega * (new[idx] - prev[idx])
+        for levels in (self.ch, self.B, self.ns):
+            levels["new"].x.scatter_forward()
+
+    def iterate_pair(self) -> tuple[np.ndarray, np.ndarray]:
+        """(z_κ, z̃_{κ+1}) on the owned dofs of φ, m, B and v, each field scaled by
+        1/‖z̃‖ (ℓ²) of the first sweep of the step (fixed within the step, so that
+        Anderson mixes differences in one set of coordinates)."""
+        if getattr(self, "_iterate_scales", None) is None:
+            scales = []
+            for levels, idx in self._relax_blocks:
+                new = levels["new"].x.array[idx]
+                norm = np.sqrt(self.comm.allreduce(float(new @ new), op=MPI.SUM))
+                scales.append(1.0 / max(norm, self.increment_floor))
+            self._iterate_scales = scales
+        prev = [levels["prev"].x.array[idx] * c for (levels, idx), c in zip(self._relax_blocks, self._iterate_scales)]
+        new = [levels["new"].x.array[idx] * c for (levels, idx), c in zip(self._relax_blocks, self._iterate_scales)]
+        return np.concatenate(prev), np.concatenate(new)
+
+    def set_iterate(self, z: np.ndarray) -> None:
+        """z_{κ+1} ← z (scaled as in :meth:`iterate_pair`) for φ, m, B and v (ghosts updated)."""
+        start = 0
+        for (levels, idx), c in zip(self._relax_blocks, self._iterate_scales):
+            levels["new"].x.array[idx] = z[start : start + idx.size] / c
+            start += idx.size
         for levels in (self.ch, self.B, self.ns):
             levels["new"].x.scatter_forward()
 

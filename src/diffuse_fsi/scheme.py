@@ -14,6 +14,7 @@ Per step (SPEC §2)::
         CH, then B, then NS       # substeps()
         increments()              # ‖z_{κ+1} − z_κ‖ / ‖z_{κ+1}‖ for v, φ, B
         [relax(ω_κ)]              # Aitken: z_{κ+1} ← z_κ + ω_κ (z̃_{κ+1} − z_κ)
+        [set_iterate(…)]          # Anderson: z_{κ+1} ← z̃_{κ+1} − ΔG γ_κ
     until all < tol               # or stall at round-off / divergence / max_iter
                                   # [frozen operators: re-factorise on a slow sweep]
     finish_step()                 # extrapolate to t^{n+1}, shift levels
@@ -22,6 +23,13 @@ Aitken's Δ² in the Irons–Tuck form (as in partitioned FSI, Küttler & Wall 2
 with the sweep residual r_κ = z̃_{κ+1} − z_κ (scaled per field by the problem),
 ω_κ = −ω_{κ−1} ⟨r_{κ−1}, r_κ − r_{κ−1}⟩ / ‖r_κ − r_{κ−1}‖², clipped to
 [omega_min, omega_max]; ω_0 = omega0.
+
+Anderson acceleration (type II, Walker & Ni 2011, SIAM J. Numer. Anal. 49:1715) of
+depth m: with x_κ = z_κ, g_κ = z̃_{κ+1} (the sweep's output) and f_κ = g_κ − x_κ in
+the problem's scaled coordinates, γ_κ minimises ‖f_κ − ΔF γ‖ over the last m
+differences ΔF = [f_{j+1} − f_j], and z_{κ+1} = g_κ − ΔG γ_κ with ΔG = [g_{j+1} − g_j].
+For an affine sweep of rank ≤ m it is exact after m + 1 sweeps, where Aitken's single
+factor treats every error mode alike.
 """
 
 from __future__ import annotations
@@ -50,6 +58,52 @@ class RelaxableProblem(CoupledProblem, Protocol):
     def sweep_residual(self) -> Any: ...  # r = z̃_{κ+1} − z_κ, scaled, local part
     def inner(self, a: Any, b: Any) -> float: ...  # global inner product
     def relax(self, omega: float) -> None: ...  # z_{κ+1} ← z_κ + ω (z̃_{κ+1} − z_κ)
+
+
+class AcceleratedProblem(CoupledProblem, Protocol):
+    """What Anderson acceleration needs in addition (``acceleration = "anderson"``)."""
+
+    def iterate_pair(self) -> tuple[Any, Any]: ...  # (z_κ, z̃_{κ+1}), scaled, local part
+    def inner(self, a: Any, b: Any) -> float: ...  # global inner product
+    def set_iterate(self, z: Any) -> None: ...  # z_{κ+1} ← z (scaled, local part)
+
+
+class Anderson:
+    """Type-II Anderson mixing of depth ``depth`` on global vectors (local parts)."""
+
+    def __init__(self, depth: int, inner: Callable[[Any, Any], float]) -> None:
+        self.depth = depth
+        self.inner = inner
+        self.dF: list[Any] = []
+        self.dG: list[Any] = []
+        self.f_prev: Any = None
+        self.g_prev: Any = None
+
+    def update(self, x: Any, g: Any) -> Any:
+        """The next iterate from the sweep's input x and output g."""
+        import numpy as np
+
+        f = g - x
+        if self.f_prev is not None:
+            self.dF.append(f - self.f_prev)
+            self.dG.append(g - self.g_prev)
+            if len(self.dF) > self.depth:
+                self.dF.pop(0)
+                self.dG.pop(0)
+        self.f_prev, self.g_prev = f, g
+        m = len(self.dF)
+        if m == 0:
+            return g
+        gram = np.array([[self.inner(a, b) for b in self.dF] for a in self.dF])
+        rhs = np.array([self.inner(a, f) for a in self.dF])
+        # Tikhonov-regularised normal equations: the columns can be nearly dependent
+        # once the loop has nearly converged
+        gram += 1e-12 * max(np.trace(gram), np.finfo(float).tiny) * np.eye(m)
+        gamma = np.linalg.solve(gram, rhs)
+        out = g.copy()
+        for c, dg in zip(gamma, self.dG):
+            out -= c * dg
+        return out
 
 
 #: outcomes of the sub-iteration loop
@@ -124,6 +178,9 @@ def fixed_point(problem: CoupledProblem, control: SubIterationControl) -> FixedP
     worst: list[float] = []
     omegas: list[float] = []
     aitken = control.acceleration == "aitken"
+    anderson = (
+        Anderson(control.anderson_depth, problem.inner) if control.acceleration == "anderson" else None  # type: ignore[attr-defined]
+    )
     frozen = control.operators == "frozen" and control.refresh_ratio > 0.0
     r_prev = None
     omega = control.omega0
@@ -152,6 +209,9 @@ def fixed_point(problem: CoupledProblem, control: SubIterationControl) -> FixedP
             relaxable.relax(omega)
             omegas.append(omega)
             r_prev = r
+        elif anderson is not None:
+            accelerated: Any = problem
+            accelerated.set_iterate(anderson.update(*accelerated.iterate_pair()))
 
 
 @dataclass

@@ -1,5 +1,5 @@
 """A short regression of falling-ball Case 1 with the shipped numerics (stabilisation
-and Aitken on): 20 steps on a coarse mesh, values stored at commit time.
+and Anderson or Aitken on): 20 steps on a coarse mesh, values stored at commit time.
 
 The run is far from the paper's resolution (ε = 0.07, h = 1/16: the viscous halo
 of μ(φ) holds the ball nearly still, SPEC §7.4); it guards the discretisation, the
@@ -32,9 +32,12 @@ EXPECTED = {
 }
 
 
-def test_case1_short_regression(tmp_path):
-    case = load_case(builtin_case_files()["falling-ball-case1"], REGRESSION)
-    assert case.stabilisation.supg_B > 0 and case.subiterations.acceleration == "aitken"
+@pytest.mark.parametrize("acceleration", ["anderson", "aitken"])
+def test_case1_short_regression(tmp_path, acceleration):
+    """The shipped Anderson mixing and Aitken reach the same fixed point (the stored
+    values were measured with Aitken; Anderson agrees to 1e-10, same sweep count)."""
+    case = load_case(builtin_case_files()["falling-ball-case1"], REGRESSION + [f"subiterations.acceleration={acceleration!r}"])
+    assert case.stabilisation.supg_B > 0 and case.subiterations.acceleration == acceleration
     summary = run(case, tmp_path, quiet=True)
     assert summary.steps == 20
     with open(tmp_path / "timeseries.csv", newline="") as fh:
@@ -43,6 +46,6 @@ def test_case1_short_regression(tmp_path):
     for key, (value, rtol) in EXPECTED.items():
         assert float(last[key]) == pytest.approx(value, rel=rtol), key
     assert all(r["status"] == "converged" and r["cuts"] == "0" for r in rows)
-    # Aitken + stabilisation: 10–11 sweeps per step here (24–25 without, measured)
+    # Aitken or Anderson + stabilisation: 11 sweeps per step here (24–26 without, measured)
     assert max(int(r["subiterations"]) for r in rows) <= 14
     assert max(abs(float(r["mass_drift_rel"])) for r in rows) < 1e-12

@@ -226,7 +226,8 @@ def test_stabilisation_rejects_unknown_tau_and_defaults_off():
 @pytest.mark.parametrize(
     "kwargs, match",
     [
-        ({"acceleration": "anderson"}, "acceleration"),
+        ({"acceleration": "broyden"}, "acceleration"),
+        ({"acceleration": "anderson", "anderson_depth": 0}, "anderson_depth"),
         ({"omega0": 0.0}, "omega"),
         ({"omega_min": 0.5, "omega0": 0.4}, "omega"),
         ({"omega_max": 0.9}, "omega"),

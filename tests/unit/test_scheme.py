@@ -521,3 +521,68 @@ def test_failed_frozen_step_is_retried_exactly_before_a_cut():
     plain = FrozenFake()
     with pytest.raises(SubIterationError):
         list(time_steps(plain, dt=0.5, t_end=1.0, control=SubIterationControl(tol=1e-8, max_iter=20)))
+
+
+# --- Anderson acceleration -------------------------------------------------------
+class CoupledFake(FakeProblem):
+    """Fields coupled by a non-normal affine sweep x_{κ+1} = x* + A (x_κ − x*): the
+    error modes contract at different rates, which one Aitken factor cannot match."""
+
+    A = [[0.95, 0.30, 0.0], [0.0, -0.60, 0.40], [0.10, 0.0, 0.80]]
+
+    def substeps(self):
+        return [("sweep", self._sweep)]
+
+    def _sweep(self) -> None:
+        import numpy as np
+
+        target = np.array([self.x_n[k] + self.dt for k in self.names])
+        x = np.array([self.prev[k] for k in self.names])
+        y = target + np.array(self.A) @ (x - target)
+        self.new = dict(zip(self.names, y))
+
+    def iterate_pair(self):
+        import numpy as np
+
+        return np.array([self.prev[k] for k in self.names]), np.array([self.new[k] for k in self.names])
+
+    def inner(self, a, b) -> float:
+        return float(a @ b)
+
+    def set_iterate(self, z) -> None:
+        self.new = dict(zip(self.names, (float(c) for c in z)))
+
+    sweep_residual = RelaxableFake.sweep_residual
+    relax = RelaxableFake.relax
+
+
+def _sweeps(acceleration: str, **kw) -> tuple[str, int, float]:
+    control = SubIterationControl(tol=1e-11, max_iter=3000, stall_tol=0.0, acceleration=acceleration, **kw)
+    fake = CoupledFake({"v": 0.0, "phi": 0.0, "B": 0.0}, offset=0.5)
+    fake.prepare_step(0.0, 0.1)
+    result = fixed_point(fake, control)
+    return result.status, result.iterations, fake.new["phi"]
+
+
+def test_anderson_solves_a_coupled_affine_sweep_in_dimension_plus_two_sweeps():
+    """Depth ≥ 3 on a 3-dimensional affine sweep: exact (GMRES-equivalent) after
+    n + 1 = 4 mixed sweeps. Measured: plain 1946, Aitken 269, Anderson 6 sweeps."""
+    import numpy as np
+
+    assert max(abs(np.linalg.eigvals(np.array(CoupledFake.A)))) > 0.9  # a slow plain loop
+    plain = _sweeps("none")
+    aitken = _sweeps("aitken", omega_max=20.0)
+    anderson = _sweeps("anderson", anderson_depth=3)
+    assert plain[0] == aitken[0] == anderson[0] == CONVERGED
+    assert anderson[1] <= 6
+    assert plain[1] >= 100 and aitken[1] > 2 * anderson[1]
+    assert anderson[2] == pytest.approx(1.1, abs=1e-9)  # the fixed point x* = x^n + Δt
+
+
+@pytest.mark.parametrize("depth, most", [(2, 15), (5, 6)])
+def test_anderson_depth_below_and_above_the_dimension(depth, most):
+    """A shallower history than the dimension still accelerates by two orders
+    (measured: depth 2 → 11 sweeps); a deeper one keeps the n + 2 bound."""
+    status, n, x = _sweeps("anderson", anderson_depth=depth)
+    assert status == CONVERGED and n <= most
+    assert x == pytest.approx(1.1, abs=1e-9)
