@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 from mpi4py import MPI
 
-from diffuse_fsi.config import Case, dump_toml
+from diffuse_fsi.config import Case, dump_toml, to_dict
 from diffuse_fsi.scheme import SubIterationError, time_steps
 from diffuse_fsi.timing import PhaseTimer
 
@@ -225,7 +225,8 @@ def run(
     out = Path(out)
     if root:
         out.mkdir(parents=True, exist_ok=True)
-        (out / "case.toml").write_text(dump_toml(case))
+        if not restart:
+            (out / "case.toml").write_text(dump_toml(case))
         stop_file = out / "STOP"
         if stop_file.exists():
             stop_file.unlink()
@@ -248,8 +249,10 @@ def run(
     csv_path = out / "timeseries.csv"
     if restart:
         step0, t0, controller = ckpt.load(problem)
-        if root and csv_path.exists():
-            _truncate_csv(csv_path, step0)
+        if root:
+            _record_restart(out, case, step0, t0)
+            if csv_path.exists():
+                _truncate_csv(csv_path, step0)
     t_end = case.time.end if end_time is None else end_time
 
     def field_writer(step: int) -> FieldWriter | None:
@@ -442,6 +445,38 @@ def _remesh(case: Case, problem: Any, comm: MPI.Comm, timer: PhaseTimer) -> tupl
         "mass_defect_n": defects.get("n", 0.0),
         "mass_defect_nm1": defects.get("nm1", 0.0),
     }
+
+
+def _flatten(data: Any, prefix: str = "") -> dict[str, Any]:
+    if isinstance(data, dict):
+        out: dict[str, Any] = {}
+        for k, v in data.items():
+            out.update(_flatten(v, f"{prefix}{k}."))
+        return out
+    return {prefix[:-1]: data}
+
+
+def _record_restart(out: Path, case: Case, step: int, t: float) -> None:
+    """Keep the provenance of a restart: the case that ran up to ``step`` stays as
+    ``case.until_step<step>.toml`` when the restart changes it (``--set``), every
+    changed key is logged in ``restarts.log``, and ``case.toml`` becomes the new case."""
+    import tomllib
+
+    from diffuse_fsi.config import load_case
+
+    path = out / "case.toml"
+    new_text = dump_toml(case)
+    changes: list[str] = []
+    if path.exists():
+        old_text = path.read_text()
+        if old_text != new_text:
+            old = _flatten(to_dict(load_case(tomllib.loads(old_text))))
+            new = _flatten(to_dict(case))
+            changes = [f"{k}: {old.get(k)!r} -> {new.get(k)!r}" for k in sorted(set(old) | set(new)) if old.get(k) != new.get(k)]
+            (out / f"case.until_step{step:07d}.toml").write_text(old_text)
+    with open(out / "restarts.log", "a") as fh:
+        fh.write(f"restart at step {step}, t = {t:.10g}: " + ("; ".join(changes) if changes else "case unchanged") + "\n")
+    path.write_text(new_text)
 
 
 def _truncate_csv(path: Path, step: int) -> None:

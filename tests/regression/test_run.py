@@ -47,6 +47,26 @@ def test_restart_equals_uninterrupted(tmp_path):
     assert float(a[-1]["velocity_y"]) < 0.0
     assert max(abs(float(r["mass_drift_rel"])) for r in a) < 1e-12
     assert (part / "case.toml").exists()
+    # an unchanged restart is logged as such and keeps no second case file
+    assert (part / "restarts.log").read_text() == "restart at step 2, t = 0.0004: case unchanged\n"
+    assert not list(part.glob("case.until_step*.toml"))
+
+
+def test_restart_with_changed_settings_keeps_the_earlier_case(tmp_path):
+    """Provenance: a restart with --set logs each changed key, keeps the case that
+    ran the first steps, and the new steps run with the new Δt."""
+    case = load_case(builtin_case_files()["falling-ball-case1"], COARSE + ["time.end=0.0008"])
+    run(case, tmp_path, end_time=0.0004, quiet=True)
+    changed = load_case(tmp_path / "case.toml", ["time.dt=1e-4", "subiterations.acceleration='aitken'"])
+    run(changed, tmp_path, restart=True, quiet=True)
+    log = (tmp_path / "restarts.log").read_text().splitlines()
+    assert log == [
+        "restart at step 2, t = 0.0004: subiterations.acceleration: 'anderson' -> 'aitken'; time.dt: 0.0002 -> 0.0001"
+    ]
+    before = load_case(tmp_path / "case.until_step0000002.toml")
+    after = load_case(tmp_path / "case.toml")
+    assert (before.time.dt, after.time.dt) == (2e-4, 1e-4)
+    assert [float(r["dt"]) for r in _rows(tmp_path / "timeseries.csv")] == pytest.approx([2e-4] * 2 + [1e-4] * 4)
 
 
 def test_cli_smoke_and_errors(tmp_path):
