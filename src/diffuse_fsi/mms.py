@@ -66,6 +66,7 @@ class MMSCase:
     diagonal: str = "right"
     control: SubIterationControl = field(default_factory=SubIterationControl)
     stabilisation: Stabilisation = field(default_factory=Stabilisation)
+    discretisation: Discretisation = field(default_factory=Discretisation)
 
     def level(self, i: int) -> tuple[int, float, float]:
         """(cells a side, Δt, h) of level i."""
@@ -118,19 +119,23 @@ class LevelResult:
 
 def with_overrides(case: MMSCase, overrides: Sequence[str]) -> MMSCase:
     """``case`` with ``stabilisation.KEY=VALUE`` / ``subiterations.KEY=VALUE`` /
-    ``physics.KEY=VALUE`` (e.g. ``physics.fraction``; ε is set by the level) applied
+    ``physics.KEY=VALUE`` (e.g. ``physics.fraction``; ε is set by the level) /
+    ``discretisation.KEY=VALUE`` applied
     (the ``--set`` of ``diffuse-fsi convergence``); bad keys raise ConfigError, bad
     values ParameterError."""
     import dataclasses
 
     from diffuse_fsi.config import ConfigError, parse_override
 
-    sections = {"stabilisation": "stabilisation", "subiterations": "control", "physics": "physics"}
+    sections = {"stabilisation": "stabilisation", "subiterations": "control", "physics": "physics",
+                "discretisation": "discretisation"}  # fmt: skip
     changes: dict[str, dict[str, Any]] = {}
     for text in overrides:
         path, value = parse_override(text)
         if len(path) != 2 or path[0] not in sections:
-            raise ConfigError(f"--set {text}: only stabilisation.KEY, subiterations.KEY or physics.KEY apply to convergence")
+            raise ConfigError(
+                f"--set {text}: only stabilisation.KEY, subiterations.KEY, physics.KEY or discretisation.KEY apply to convergence"
+            )
         target = getattr(case, sections[path[0]])
         if path[1] not in {f.name for f in dataclasses.fields(target)}:
             raise ConfigError(f"--set {text}: unknown key {path[1]!r} in {path[0]}")
@@ -146,10 +151,13 @@ def build_problem(
     level: int,
     comm: MPI.Comm = MPI.COMM_WORLD,
     *,
-    discretisation: Discretisation = Discretisation(),
+    discretisation: Discretisation | None = None,
     timer: PhaseTimer | None = None,
 ) -> tuple[FSIProblem, float]:
-    """The FEM problem of ``case`` at refinement ``level``, initialised at t = 0."""
+    """The FEM problem of ``case`` at refinement ``level``, initialised at t = 0
+    (with ``case.discretisation`` unless ``discretisation`` is given)."""
+    if discretisation is None:
+        discretisation = case.discretisation
     n, dt, h = case.level(level)
     diagonal = {
         "right": dmesh.DiagonalType.right,
@@ -245,7 +253,7 @@ def run_level(
     level: int,
     comm: MPI.Comm = MPI.COMM_WORLD,
     *,
-    discretisation: Discretisation = Discretisation(),
+    discretisation: Discretisation | None = None,
     progress: Any = None,
     scheme: str = "partitioned",
 ) -> LevelResult:

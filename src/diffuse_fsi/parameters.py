@@ -124,11 +124,17 @@ class Discretisation:
     degree_p: int = 1
     degree_phi: int = 2
     degree_B: int = 1
+    #: quadrature degree of the Galerkin terms of (m1)–(m5); 0: UFL's estimate of the
+    #: integrand's polynomial degree (exact for polynomial coefficients: 7 for the
+    #: P2 momentum operator with P2 ρ(φ), 5 for Cahn–Hilliard and B)
+    quadrature_degree: int = 0
 
     def __post_init__(self) -> None:
         for name in ("degree_v", "degree_p", "degree_phi", "degree_B"):
             if getattr(self, name) < 1:
                 raise ParameterError(f"{name} must be >= 1, got {getattr(self, name)!r}")
+        if self.quadrature_degree < 0:
+            raise ParameterError(f"quadrature_degree must be >= 0 (0: estimated), got {self.quadrature_degree!r}")
         if self.degree_v <= self.degree_p:
             raise ParameterError(
                 "degree_v must exceed degree_p (an inf-sup stable Taylor–Hood pair), "

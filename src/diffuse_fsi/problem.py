@@ -270,6 +270,9 @@ class FSIProblem:
         hdt = self.half_dt
         dx = ufl.dx(domain=self.mesh)
         dx_exact = ufl.dx(domain=self.mesh, metadata={"quadrature_degree": qdeg})
+        # the Galerkin terms of the three sub-problems (discretisation.quadrature_degree)
+        q_gal = self.disc.quadrature_degree
+        dx_gal = ufl.dx(domain=self.mesh, metadata={"quadrature_degree": q_gal}) if q_gal else dx
         trace_term = self.physics.trace_term
 
         phi_n, _ = ufl.split(self.ch["n"])
@@ -311,7 +314,7 @@ class FSIProblem:
             phi, m, psi, kappa,
             phi_t=(phi - phi_n) / hdt, v=v_k, phi_lagged=phi_k, materials=mat,
             gamma=self.gamma, eps=self.eps,
-            B_lagged=B_k if (trace_term and self.physics.elastic) else None, dx=dx,
+            B_lagged=B_k if (trace_term and self.physics.elastic) else None, dx=dx_gal,
             supg_tau=tau_phi, source=source_phi, dx_stab=dx_ch,
         )  # fmt: skip
         L_step = None
@@ -358,7 +361,7 @@ class FSIProblem:
                 dx_lumped = ufl.dx(domain=self.mesh, metadata={"quadrature_rule": "vertex", "quadrature_degree": 1})
             F = elastic_tensor_residual(
                 Bt, A, B_t=(Bt - B_n) / hdt, v=v_k, phi=phi_new, materials=mat,
-                delta_stab=self.delta_stab, dx=dx, supg_tau=tau_B, source=source_B, dx_stab=dx_B,
+                delta_stab=self.delta_stab, dx=dx_gal, supg_tau=tau_B, source=source_B, dx_stab=dx_B,
                 dx_lumped=dx_lumped, lump_transport=stab.B_lumping == "full",
             )  # fmt: skip
             L_step = None
@@ -414,7 +417,7 @@ class FSIProblem:
             v, pr, z, q,
             rho_v_t=(mat.rho(phi_new) * v - mat.rho(phi_n) * v_n) / hdt, v_conv=v_k,
             phi=phi_new, m=m_new, B=B_new, materials=mat, gamma=self.gamma, eps=self.eps,
-            body_force=self.body_force, dx=dx, supg_tau=tau_M, grad_div=grad_div, source=source_v,
+            body_force=self.body_force, dx=dx_gal, supg_tau=tau_M, grad_div=grad_div, source=source_v,
             dx_stab=dx_ns, elastic_jacobian=elastic_jacobian,
         )  # fmt: skip
         L_step = None

@@ -144,6 +144,12 @@ def test_discretisation_rejects_degree_below_one(name, value):
         Discretisation(**kwargs)
 
 
+def test_discretisation_rejects_a_negative_quadrature_degree():
+    with pytest.raises(ParameterError, match="quadrature_degree must be >= 0"):
+        Discretisation(quadrature_degree=-1)
+    assert Discretisation().quadrature_degree == 0  # UFL's estimate
+
+
 @pytest.mark.parametrize("v, p", [(1, 1), (2, 2), (2, 3)])
 def test_discretisation_rejects_unstable_pair(v, p):
     with pytest.raises(ParameterError, match=names("degree_v") + " must exceed " + names("degree_p")):

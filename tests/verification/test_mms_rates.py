@@ -45,6 +45,20 @@ def test_error_regression(serial_results, name):
         assert getattr(r, key) == pytest.approx(value, rel=1e-6), key
 
 
+def test_capped_quadrature_keeps_the_errors(serial_results):
+    """discretisation.quadrature_degree = 4 (the 2p rule of P2; UFL estimates 5-8
+    for these integrands): the level-1 and -2 errors of Case 1 move by < 1e-4
+    relative (measured levels 1-3: ≤ 6e-6; the step's assembly is 17 % cheaper)."""
+    from diffuse_fsi.mms import with_overrides
+
+    case = with_overrides(MMS_CASES["mms-case1"], ["discretisation.quadrature_degree=4"])
+    assert case.discretisation.quadrature_degree == 4
+    for lv in (1, 2):
+        capped = run_level(case, lv, MPI.COMM_SELF)
+        for key in KEYS:
+            assert getattr(capped, key) == pytest.approx(getattr(serial_results["mms-case1"][lv], key), rel=1e-4), (lv, key)
+
+
 MPI_CODE = """
 import json
 from mpi4py import MPI
