@@ -28,8 +28,8 @@ Anderson acceleration (type II, Walker & Ni 2011, SIAM J. Numer. Anal. 49:1715) 
 depth m: with x_κ = z_κ, g_κ = z̃_{κ+1} (the sweep's output) and f_κ = g_κ − x_κ in
 the problem's scaled coordinates, γ_κ minimises ‖f_κ − ΔF γ‖ over the last m
 differences ΔF = [f_{j+1} − f_j], and z_{κ+1} = g_κ − ΔG γ_κ with ΔG = [g_{j+1} − g_j].
-For an affine sweep of rank ≤ m it is exact after m + 1 sweeps, where Aitken's single
-factor treats every error mode alike.
+For an affine sweep in n ≤ m unknowns it is exact after n + 1 mixed sweeps (it is
+equivalent to GMRES there), where Aitken's single factor treats every error mode alike.
 """
 
 from __future__ import annotations
