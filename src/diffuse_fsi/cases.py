@@ -118,7 +118,7 @@ def check_resolution(case: Case, msh: Any) -> float:
             msh, eps, cells_per_eps=case.mesh.cells_per_eps, where=where, measure="min_edge"
         )
     except ValueError as exc:
-        raise ConfigError(f"mesh cannot resolve physics.eps = {eps:g}: {exc}") from None
+        raise ConfigError(f"physics.eps: {exc}") from None
 
 
 def build_problem(case: Case, comm: MPI.Comm = MPI.COMM_WORLD, msh: Any = None, timer: Any = None) -> FSIProblem:
