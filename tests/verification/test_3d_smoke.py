@@ -71,11 +71,13 @@ def test_falling_sphere_3d():
     assert math.sqrt(dev) < 1e-2, math.sqrt(dev)
 
 
-def test_iterative_solver_path_matches_direct_on_the_3d_sphere(tmp_path):
+@pytest.mark.parametrize("velocity_pc", ["bjacobi", "gamg"])
+def test_iterative_solver_path_matches_direct_on_the_3d_sphere(tmp_path, velocity_pc):
     """The shipped 3D case (tiny preset): Navier–Stokes by FGMRES + fieldsplit/Schur
-    (GAMG, Jacobi on selfp), B by GMRES + block-Jacobi ILU and Cahn–Hilliard by FGMRES
-    on the row-swapped system + fieldsplit/Schur give the direct (MUMPS) time series
-    to 1e-8 (measured 8e-11 in the velocity)."""
+    (block-Jacobi ILU as shipped, or GAMG, on the velocity; Jacobi on selfp), B by
+    GMRES + block-Jacobi ILU and Cahn–Hilliard by FGMRES on the row-swapped system +
+    fieldsplit/Schur give the direct (MUMPS) time series to 1e-8 (measured 8e-11 in
+    the velocity with GAMG)."""
     import csv
 
     from diffuse_fsi.cases import builtin_case_files
@@ -83,8 +85,10 @@ def test_iterative_solver_path_matches_direct_on_the_3d_sphere(tmp_path):
     from diffuse_fsi.runner import run
 
     path = builtin_case_files()["falling-sphere-3d"]
-    iterative = load_case(path, ["output.figures=false"], preset="tiny")
+    iterative = load_case(path, ["output.figures=false", f"solvers.navier_stokes.fieldsplit_u_pc_type={velocity_pc!r}"],
+                          preset="tiny")  # fmt: skip
     assert iterative.solvers.navier_stokes["pc_type"] == "fieldsplit"
+    assert iterative.solvers.navier_stokes["fieldsplit_u_pc_type"] == velocity_pc
     assert iterative.solvers.cahn_hilliard["swap_rows"] is True
     lu = '{pc_type="lu", ksp_type="preonly"}'
     direct = load_case(path, ["output.figures=false"] + [f"solvers.{s}={lu}" for s in ("navier_stokes", "elastic_tensor", "cahn_hilliard")],
@@ -117,7 +121,7 @@ if MPI.COMM_WORLD.rank == 0:
 
 @pytest.mark.mpi
 def test_iterative_3d_sphere_on_two_ranks_matches_serial_direct(tmp_path, mpi_runner):
-    """The fully iterative 3D case on 2 ranks (block-Jacobi ILU and GAMG now split
+    """The fully iterative 3D case on 2 ranks (its block-Jacobi ILU blocks now split
     across ranks) gives the serial MUMPS time series to 1e-8."""
     import csv
 
