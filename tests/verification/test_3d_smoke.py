@@ -79,14 +79,19 @@ def test_iterative_solver_path_matches_direct_on_the_3d_sphere(tmp_path, velocit
     fieldsplit/Schur give the direct (MUMPS) time series to 1e-8 (measured 8e-11 in
     the velocity with GAMG)."""
     import csv
+    import tomllib
 
     from diffuse_fsi.cases import builtin_case_files
     from diffuse_fsi.config import load_case
     from diffuse_fsi.runner import run
 
     path = builtin_case_files()["falling-sphere-3d"]
-    iterative = load_case(path, ["output.figures=false", f"solvers.navier_stokes.fieldsplit_u_pc_type={velocity_pc!r}"],
-                          preset="tiny")  # fmt: skip
+    data = tomllib.loads(path.read_text())
+    ns = data["solvers"]["navier_stokes"]
+    if velocity_pc != ns["fieldsplit_u_pc_type"]:
+        ns["fieldsplit_u_pc_type"] = velocity_pc
+        ns.pop("fieldsplit_u_sub_pc_type")  # (an option GAMG would leave unused)
+    iterative = load_case(data, ["output.figures=false"], preset="tiny")
     assert iterative.solvers.navier_stokes["pc_type"] == "fieldsplit"
     assert iterative.solvers.navier_stokes["fieldsplit_u_pc_type"] == velocity_pc
     assert iterative.solvers.cahn_hilliard["swap_rows"] is True
