@@ -462,7 +462,8 @@ def _record_restart(out: Path, case: Case, step: int, t: float) -> None:
     changed key is logged in ``restarts.log``, and ``case.toml`` becomes the new case."""
     import tomllib
 
-    from diffuse_fsi.config import load_case
+    from diffuse_fsi.config import ConfigError, load_case
+    from diffuse_fsi.parameters import ParameterError
 
     path = out / "case.toml"
     new_text = dump_toml(case)
@@ -470,9 +471,14 @@ def _record_restart(out: Path, case: Case, step: int, t: float) -> None:
     if path.exists():
         old_text = path.read_text()
         if old_text != new_text:
-            old = _flatten(to_dict(load_case(tomllib.loads(old_text))))
-            new = _flatten(to_dict(case))
-            changes = [f"{k}: {old.get(k)!r} -> {new.get(k)!r}" for k in sorted(set(old) | set(new)) if old.get(k) != new.get(k)]
+            try:
+                old = _flatten(to_dict(load_case(tomllib.loads(old_text))))
+            except (ConfigError, ParameterError, tomllib.TOMLDecodeError) as exc:
+                # written by a version with other keys: keep it, name why it is not compared
+                changes = [f"earlier case.toml not comparable ({exc})"]
+            else:
+                new = _flatten(to_dict(case))
+                changes = [f"{k}: {old.get(k)!r} -> {new.get(k)!r}" for k in sorted(set(old) | set(new)) if old.get(k) != new.get(k)]
             (out / f"case.until_step{step:07d}.toml").write_text(old_text)
     with open(out / "restarts.log", "a") as fh:
         fh.write(f"restart at step {step}, t = {t:.10g}: " + ("; ".join(changes) if changes else "case unchanged") + "\n")
