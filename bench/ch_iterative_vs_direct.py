@@ -9,7 +9,6 @@ LU factorise + solve and solve-only times, their relative difference, peak RSS.
 
 from __future__ import annotations
 
-import argparse
 import json
 import resource
 import time
@@ -17,25 +16,14 @@ import time
 from mpi4py import MPI
 from petsc4py import PETSc
 
-from diffuse_fsi.cases import build_problem, load_builtin_or_file
-from diffuse_fsi.scheme import time_steps
+from _sphere_state import sphere_arguments, sphere_system
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--cells", type=int, default=16)
-    ap.add_argument("--eps", type=float, default=0.0625)
-    args = ap.parse_args()
+    args = sphere_arguments(__doc__)
     n = args.cells
     comm = MPI.COMM_WORLD
-    case = load_builtin_or_file("falling-sphere-3d", [f"domain.cells=[{n},{n},{n}]", f"physics.eps={args.eps}"], None)
-    problem = build_problem(case, comm)
-    for info in time_steps(problem, dt=case.time.dt, t_end=1.0001 * case.time.dt, control=case.subiterations):
-        pass
-    solver = problem.ch_solver
-    problem.prepare_step(info.t, case.time.dt)
-    problem.predict()
-    solver.assemble()
+    _, _, solver = sphere_system(n, args.eps, "ch_solver", comm)
     out: dict = {"cells": n, "eps": args.eps, "unknowns": solver.A.getSize()[0], "iterative_s": []}
     for _ in range(2):
         t0 = time.perf_counter()

@@ -13,15 +13,13 @@ one run.
 
 from __future__ import annotations
 
-import argparse
 import time
 
 import numpy as np
 from mpi4py import MPI
 from petsc4py import PETSc
 
-from diffuse_fsi.cases import build_problem, load_builtin_or_file
-from diffuse_fsi.scheme import time_steps
+from _sphere_state import sphere_arguments, sphere_system
 
 ILU = {"fieldsplit_u_pc_type": "bjacobi", "fieldsplit_u_sub_pc_type": "ilu"}
 VARIANTS = {
@@ -34,20 +32,10 @@ VARIANTS = {
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--cells", type=int, default=16)
-    ap.add_argument("--eps", type=float, default=0.0625)
-    args = ap.parse_args()
+    args = sphere_arguments(__doc__)
     comm = MPI.COMM_WORLD
     n = args.cells
-    case = load_builtin_or_file("falling-sphere-3d", [f"domain.cells=[{n},{n},{n}]", f"physics.eps={args.eps}"], None)
-    problem = build_problem(case, comm)
-    for info in time_steps(problem, dt=case.time.dt, t_end=1.0001 * case.time.dt, control=case.subiterations):
-        pass
-    solver = problem.ns_solver
-    problem.prepare_step(info.t, case.time.dt)
-    problem.predict()
-    solver.assemble()
+    case, problem, solver = sphere_system(n, args.eps, "ns_solver", comm)
     A, b = solver.A, solver.b
     n_owned, start = b.getLocalSize(), A.getOwnershipRange()[0]
     splits = [(name, PETSc.IS().createGeneral(np.sort(m[m < n_owned]).astype(PETSc.IntType) + start, comm=comm))
