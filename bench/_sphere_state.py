@@ -21,7 +21,8 @@ def sphere_system(cells: int, eps: float, which: str, comm: Any) -> tuple[Any, A
     from diffuse_fsi.cases import build_problem, load_builtin_or_file
     from diffuse_fsi.scheme import time_steps
 
-    case = load_builtin_or_file("falling-sphere-3d", [f"domain.cells=[{cells},{cells},{cells}]", f"physics.eps={eps}"])
+    sets = [f"domain.cells=[{cells},{cells},{cells}]", f"physics.eps={eps}"]
+    case = load_builtin_or_file("falling-sphere-3d", sets)
     problem = build_problem(case, comm)
     for info in time_steps(problem, dt=case.time.dt, t_end=1.0001 * case.time.dt, control=case.subiterations):
         pass

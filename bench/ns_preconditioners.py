@@ -38,8 +38,10 @@ def main() -> None:
     case, problem, solver = sphere_system(n, args.eps, "ns_solver", comm)
     A, b = solver.A, solver.b
     n_owned, start = b.getLocalSize(), A.getOwnershipRange()[0]
-    splits = [(name, PETSc.IS().createGeneral(np.sort(m[m < n_owned]).astype(PETSc.IntType) + start, comm=comm))
-              for name, m in (("u", problem.map_v), ("p", problem.map_p))]  # fmt: skip
+    def owned(m):
+        return PETSc.IS().createGeneral(np.sort(m[m < n_owned]).astype(PETSc.IntType) + start, comm=comm)
+
+    splits = [("u", owned(problem.map_v)), ("p", owned(problem.map_p))]
     base = {**dict(case.solvers.navier_stokes), **ILU}
     reference = None
     if comm.rank == 0:

@@ -134,7 +134,8 @@ def with_overrides(case: MMSCase, overrides: Sequence[str]) -> MMSCase:
         path, value = parse_override(text)
         if len(path) != 2 or path[0] not in sections:
             raise ConfigError(
-                f"--set {text}: only stabilisation.KEY, subiterations.KEY, physics.KEY or discretisation.KEY apply to convergence"
+                f"--set {text}: only stabilisation.KEY, subiterations.KEY, physics.KEY or "
+                "discretisation.KEY apply to convergence"
             )
         target = getattr(case, sections[path[0]])
         if path[1] not in {f.name for f in dataclasses.fields(target)}:

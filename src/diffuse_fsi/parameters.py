@@ -134,7 +134,9 @@ class Discretisation:
             if getattr(self, name) < 1:
                 raise ParameterError(f"{name} must be >= 1, got {getattr(self, name)!r}")
         if self.quadrature_degree < 0:
-            raise ParameterError(f"quadrature_degree must be >= 0 (0: estimated), got {self.quadrature_degree!r}")
+            raise ParameterError(
+                f"quadrature_degree must be >= 0 (0: estimated), got {self.quadrature_degree!r}"
+            )
         if self.degree_v <= self.degree_p:
             raise ParameterError(
                 "degree_v must exceed degree_p (an inf-sup stable Taylor–Hood pair), "

@@ -696,8 +696,9 @@ class FSIProblem:
                 norm = np.sqrt(self.comm.allreduce(float(new @ new), op=MPI.SUM))
                 scales.append(1.0 / max(norm, self.increment_floor))
             self._iterate_scales = scales
-        prev = [levels["prev"].x.array[idx] * c for (levels, idx), c in zip(self._relax_blocks, self._iterate_scales)]
-        new = [levels["new"].x.array[idx] * c for (levels, idx), c in zip(self._relax_blocks, self._iterate_scales)]
+        blocks = list(zip(self._relax_blocks, self._iterate_scales))
+        prev = [levels["prev"].x.array[idx] * c for (levels, idx), c in blocks]
+        new = [levels["new"].x.array[idx] * c for (levels, idx), c in blocks]
         return np.concatenate(prev), np.concatenate(new)
 
     def set_iterate(self, z: np.ndarray) -> None:

@@ -478,10 +478,13 @@ def _record_restart(out: Path, case: Case, step: int, t: float) -> None:
                 changes = [f"earlier case.toml not comparable ({exc})"]
             else:
                 new = _flatten(to_dict(case))
-                changes = [f"{k}: {old.get(k)!r} -> {new.get(k)!r}" for k in sorted(set(old) | set(new)) if old.get(k) != new.get(k)]
+                changes = [
+                    f"{k}: {old.get(k)!r} -> {new.get(k)!r}" for k in sorted(set(old) | set(new)) if old.get(k) != new.get(k)
+                ]
             (out / f"case.until_step{step:07d}.toml").write_text(old_text)
     with open(out / "restarts.log", "a") as fh:
-        fh.write(f"restart at step {step}, t = {t:.10g}: " + ("; ".join(changes) if changes else "case unchanged") + "\n")
+        what = "; ".join(changes) if changes else "case unchanged"
+        fh.write(f"restart at step {step}, t = {t:.10g}: {what}\n")
     path.write_text(new_text)
 
 

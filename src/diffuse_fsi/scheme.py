@@ -178,9 +178,9 @@ def fixed_point(problem: CoupledProblem, control: SubIterationControl) -> FixedP
     worst: list[float] = []
     omegas: list[float] = []
     aitken = control.acceleration == "aitken"
-    anderson = (
-        Anderson(control.anderson_depth, problem.inner) if control.acceleration == "anderson" else None  # type: ignore[attr-defined]
-    )
+    anderson = None
+    if control.acceleration == "anderson":
+        anderson = Anderson(control.anderson_depth, problem.inner)  # type: ignore[attr-defined]
     frozen = control.operators == "frozen" and control.refresh_ratio > 0.0
     r_prev = None
     omega = control.omega0

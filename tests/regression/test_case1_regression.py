@@ -36,7 +36,8 @@ EXPECTED = {
 def test_case1_short_regression(tmp_path, acceleration):
     """The shipped Anderson mixing and Aitken reach the same fixed point (the stored
     values were measured with Aitken; Anderson agrees to 1e-10, same sweep count)."""
-    case = load_case(builtin_case_files()["falling-ball-case1"], REGRESSION + [f"subiterations.acceleration={acceleration!r}"])
+    sets = REGRESSION + [f"subiterations.acceleration={acceleration!r}"]
+    case = load_case(builtin_case_files()["falling-ball-case1"], sets)
     assert case.stabilisation.supg_B > 0 and case.subiterations.acceleration == acceleration
     summary = run(case, tmp_path, quiet=True)
     assert summary.steps == 20

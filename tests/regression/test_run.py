@@ -66,12 +66,14 @@ def test_restart_with_changed_settings_keeps_the_earlier_case(tmp_path):
     before = load_case(tmp_path / "case.until_step0000002.toml")
     after = load_case(tmp_path / "case.toml")
     assert (before.time.dt, after.time.dt) == (2e-4, 1e-4)
-    assert [float(r["dt"]) for r in _rows(tmp_path / "timeseries.csv")] == pytest.approx([2e-4] * 2 + [1e-4] * 4)
+    dts = [float(r["dt"]) for r in _rows(tmp_path / "timeseries.csv")]
+    assert dts == pytest.approx([2e-4] * 2 + [1e-4] * 4)
     # an earlier case.toml this version cannot read (another version's keys) is kept, not compared
     (tmp_path / "case.toml").write_text((tmp_path / "case.toml").read_text() + "\n[retired]\nkey = 1\n")
     run(changed, tmp_path, restart=True, quiet=True)
     last = (tmp_path / "restarts.log").read_text().splitlines()[-1]
-    assert last.startswith("restart at step 6, t = 0.0008: earlier case.toml not comparable (") and "retired" in last
+    assert last.startswith("restart at step 6, t = 0.0008: earlier case.toml not comparable (")
+    assert "retired" in last
     assert "[retired]" in (tmp_path / "case.until_step0000006.toml").read_text()
 
 

@@ -55,8 +55,9 @@ def test_capped_quadrature_keeps_the_errors(serial_results):
     assert case.discretisation.quadrature_degree == 4
     for lv in (1, 2):
         capped = run_level(case, lv, MPI.COMM_SELF)
+        estimated = serial_results["mms-case1"][lv]
         for key in KEYS:
-            assert getattr(capped, key) == pytest.approx(getattr(serial_results["mms-case1"][lv], key), rel=1e-4), (lv, key)
+            assert getattr(capped, key) == pytest.approx(getattr(estimated, key), rel=1e-4), (lv, key)
 
 
 MPI_CODE = """
