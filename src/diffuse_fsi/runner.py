@@ -75,8 +75,50 @@ class _Stopper:
             signal.signal(signal.SIGINT, self._old)
 
 
+_GROUPS = (("ch", "W_ch"), ("B", "V_B"), ("ns", "W_ns"))
+
+
+def _dof_keys(V: Any) -> np.ndarray:
+    """A key per local dof of ``V`` (unrolled, owned and ghost) that does not depend on
+    the partition: (sub-space, component, x, y, z), as int64 rows with the coordinates
+    quantised to 1e-10 of the mesh extent (the same mesh gives the same keys on any
+    number of ranks)."""
+    n_sub = V.num_sub_spaces if V.dofmap.index_map_bs == 1 else 0
+    bs_V = V.dofmap.index_map_bs
+    size = (V.dofmap.index_map.size_local + V.dofmap.index_map.num_ghosts) * bs_V
+    keys = np.zeros((size, 5), dtype=np.int64)
+    x = V.mesh.geometry.x
+    extent = float(V.mesh.comm.allreduce(float(np.ptp(x, axis=0).max()) if x.size else 0.0, op=MPI.MAX)) or 1.0
+    parts = [(i, *V.sub(i).collapse()) for i in range(n_sub)] if n_sub else [(0, V, np.arange(size))]
+    for i, Vi, dofs in parts:
+        dofs = np.asarray(dofs).ravel()  # (collapse() returns it wrapped in a list)
+        bs = Vi.dofmap.index_map_bs
+        coords = np.round(Vi.tabulate_dof_coordinates() / (1e-10 * extent)).astype(np.int64)
+        j = np.arange(dofs.size)
+        keys[dofs] = np.column_stack([np.full(j.size, i), j % bs, coords[j // bs]])
+    return keys
+
+
+def _portable_keys(problem: Any, group: str, space: str) -> np.ndarray:
+    """:func:`_dof_keys` of one of the problem's spaces, computed once per problem (mesh)."""
+    cache = problem.__dict__.setdefault("_portable_keys", {})
+    if group not in cache:
+        cache[group] = _dof_keys(getattr(problem, space))
+    return cache[group]
+
+
+def _as_rows(keys: np.ndarray) -> np.ndarray:
+    """Key rows as one comparable item each (for sorting and searching)."""
+    keys = np.ascontiguousarray(keys)
+    return keys.view(np.dtype((np.void, keys.dtype.itemsize * keys.shape[1]))).ravel()
+
+
 class Checkpoint:
-    """Every time level the scheme needs, per rank (same mesh and rank count to restart)."""
+    """Every time level the scheme needs. Two forms: per rank (``rank*_of_N.npz``, the
+    local arrays: a restart on the same N is exact), and portable
+    (``portable_rank*_of_N.npz``, the owned values with partition-independent dof keys:
+    a restart on another rank count matches them by key). A restart reads the most
+    recent checkpoint, preferring the exact form when both are as recent."""
 
     def __init__(self, directory: Path, comm: MPI.Comm) -> None:
         self.dir = directory
@@ -85,12 +127,21 @@ class Checkpoint:
     def _file(self) -> Path:
         return self.dir / f"rank{self.comm.rank:04d}_of_{self.comm.size:04d}.npz"
 
+    def _portable(self, rank: int, size: int) -> Path:
+        return self.dir / f"portable_rank{rank:04d}_of_{size:04d}.npz"
+
     def save(self, problem: Any, step: int, t: float, controller: tuple[float | None, int] = (None, 0)) -> None:
         self.dir.mkdir(parents=True, exist_ok=True)
         arrays = {}
-        for group, levels in (("ch", problem.ch), ("B", problem.B), ("ns", problem.ns)):
+        portable = {}
+        for group, space in _GROUPS:
+            levels = getattr(problem, group)
+            V = getattr(problem, space)
+            n_owned = V.dofmap.index_map.size_local * V.dofmap.index_map_bs
+            portable[f"keys_{group}"] = _portable_keys(problem, group, space)[:n_owned]
             for key in ("n", "nm1"):
                 arrays[f"{group}_{key}"] = levels[key].x.array
+                portable[f"{group}_{key}"] = levels[key].x.array[:n_owned]
         meta = {"step": step, "t": t, "dt_prev": problem.dt_prev, "mass_target": problem.mass_target,
                 "next_dt": controller[0], "easy_steps": controller[1]}  # fmt: skip
         points = problem.mesh_points
@@ -99,9 +150,10 @@ class Checkpoint:
             tmp_p = self.dir / "mesh_points.tmp.npy"
             np.save(tmp_p, points)
             tmp_p.replace(self.dir / "mesh_points.npy")
-        tmp = self._file().with_suffix(".tmp.npz")
-        np.savez(tmp, meta=json.dumps(meta), **arrays)
-        tmp.replace(self._file())
+        for target, data in ((self._file(), arrays), (self._portable(self.comm.rank, self.comm.size), portable)):
+            tmp = target.with_suffix(".tmp.npz")
+            np.savez(tmp, meta=json.dumps(meta), **data)
+            tmp.replace(target)
         self.comm.Barrier()
         # a restart from here factorises its operators afresh; so does the run that
         # goes on, so that both continue identically (frozen operators reused over
@@ -113,29 +165,82 @@ class Checkpoint:
         path = self.dir / "mesh_points.npy"
         return np.load(path) if path.exists() else None
 
+    @staticmethod
+    def _step_of(path: Path) -> int:
+        with np.load(path) as data:
+            return int(json.loads(str(data["meta"]))["step"])
+
+    def _candidates(self) -> list[tuple[int, int, str]]:
+        """(step, preference, kind) of every complete checkpoint set in the directory."""
+        out = []
+        exact = [self.dir / f"rank{r:04d}_of_{self.comm.size:04d}.npz" for r in range(self.comm.size)]
+        if all(p.exists() for p in exact):
+            out.append((min(self._step_of(p) for p in exact), 1, f"exact:{self.comm.size}"))
+        sizes = {int(p.stem.split("_of_")[1]) for p in self.dir.glob("portable_rank*_of_*.npz")}
+        for size in sizes:
+            files = [self._portable(r, size) for r in range(size)]
+            if all(p.exists() for p in files):
+                steps = {self._step_of(p) for p in files}
+                if len(steps) == 1:  # (a set interrupted while written is not used)
+                    out.append((steps.pop(), 0, f"portable:{size}"))
+        return out
+
     def exists(self) -> bool:
-        return bool(self.comm.allreduce(self._file().exists(), op=MPI.LAND))
+        found = bool(self._candidates()) if self.comm.rank == 0 else False
+        return bool(self.comm.bcast(found, root=0))
 
     def load(self, problem: Any) -> tuple[int, float, tuple[float | None, int]]:
-        if not self.exists():
-            raise FileNotFoundError(
-                f"no checkpoint for {self.comm.size} rank(s) in {self.dir} (restart with the rank count that wrote it)"
-            )
-        data = np.load(self._file())
-        for group, levels in (("ch", problem.ch), ("B", problem.B), ("ns", problem.ns)):
-            for key in ("n", "nm1"):
-                arr = data[f"{group}_{key}"]
-                if arr.shape != levels[key].x.array.shape:
-                    raise ValueError(
-                        f"checkpoint in {self.dir} does not match this mesh ({group} level {key}: "
-                        f"{arr.shape[0]} values, the mesh has {levels[key].x.array.shape[0]}): was the "
-                        "case changed, or was the checkpoint written by a version that meshed differently?"
-                    )
-                levels[key].x.array[:] = arr
-        meta = json.loads(str(data["meta"]))
+        choice = max(self._candidates(), default=None) if self.comm.rank == 0 else None
+        choice = self.comm.bcast(choice, root=0)
+        if choice is None:
+            raise FileNotFoundError(f"no checkpoint in {self.dir}")
+        kind, size = choice[2].split(":")
+        if kind == "exact":
+            meta = self._load_exact(problem)
+        else:
+            meta = self._load_portable(problem, int(size))
         problem.dt_prev = meta["dt_prev"]
         problem.mass_target = meta["mass_target"]
         return int(meta["step"]), float(meta["t"]), (meta.get("next_dt"), int(meta.get("easy_steps", 0)))
+
+    def _mismatch(self, what: str) -> ValueError:
+        return ValueError(
+            f"checkpoint in {self.dir} does not match this mesh ({what}): was the case changed, "
+            "or was the checkpoint written by a version that meshed differently?"
+        )
+
+    def _load_exact(self, problem: Any) -> dict[str, Any]:
+        data = np.load(self._file())
+        for group, _ in _GROUPS:
+            levels = getattr(problem, group)
+            for key in ("n", "nm1"):
+                arr = data[f"{group}_{key}"]
+                if arr.shape != levels[key].x.array.shape:
+                    raise self._mismatch(
+                        f"{group} level {key}: {arr.shape[0]} values, the mesh has {levels[key].x.array.shape[0]}"
+                    )
+                levels[key].x.array[:] = arr
+        return json.loads(str(data["meta"]))
+
+    def _load_portable(self, problem: Any, size: int) -> dict[str, Any]:
+        """Values written on ``size`` ranks, matched to this partition by dof key."""
+        files = [np.load(self._portable(r, size)) for r in range(size)]
+        for group, space in _GROUPS:
+            levels = getattr(problem, group)
+            saved = _as_rows(np.concatenate([f[f"keys_{group}"] for f in files]))
+            order = np.argsort(saved)
+            local = _as_rows(_portable_keys(problem, group, space))
+            pos = np.minimum(np.searchsorted(saved[order], local), saved.size - 1)
+            found = order[pos]
+            missing = int(self.comm.allreduce(int(np.count_nonzero(saved[found] != local)), op=MPI.SUM))
+            imap = getattr(problem, space).dofmap.index_map
+            n_global = imap.size_global * getattr(problem, space).dofmap.index_map_bs
+            if missing or saved.size != n_global:
+                raise self._mismatch(f"{group}: {saved.size} values saved, {n_global} dofs here, {missing} unmatched")
+            for key in ("n", "nm1"):
+                values = np.concatenate([f[f"{group}_{key}"] for f in files])
+                levels[key].x.array[:] = values[found]
+        return json.loads(str(files[0]["meta"]))
 
 
 class FieldWriter:

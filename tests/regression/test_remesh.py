@@ -146,6 +146,45 @@ def test_remeshing_under_mpi_matches_serial(tmp_path, mpi_runner):
     print("worst relative difference", worst)
 
 
+MPI_RESTART = """
+import csv, json
+from mpi4py import MPI
+from diffuse_fsi.cases import builtin_case_files
+from diffuse_fsi.config import load_case
+from diffuse_fsi.runner import run
+case = load_case(builtin_case_files()["falling-ball-case1"], SETS)
+run(case, OUT, restart=RESTART, end_time=END, quiet=True)
+if MPI.COMM_WORLD.rank == 0:
+    print(json.dumps(list(csv.DictReader(open(OUT + "/timeseries.csv")))))
+"""
+
+
+@pytest.mark.mpi
+def test_restart_on_another_rank_count_continues_the_run(tmp_path, mpi_runner):
+    """Portable checkpoints: a remeshing run checkpointed on 1 rank continues on 2 ranks,
+    and one checkpointed on 2 ranks continues on 1, each matching the uninterrupted
+    serial time series to 1e-9 (the checkpoint after a remesh, matched by dof key)."""
+    sets = REMESH + ["time.end=0.0012"]
+    case = load_case(builtin_case_files()["falling-ball-case1"], sets)
+    run(case, tmp_path / "serial", quiet=True)
+    serial = _rows(tmp_path / "serial" / "timeseries.csv")
+    head = f"SETS = {sets!r}\n"
+    # 1 rank -> 2 ranks
+    run(case, tmp_path / "a", end_time=0.0006, quiet=True)
+    a = mpi_runner(head + f"OUT = {str(tmp_path / 'a')!r}\nRESTART = True\nEND = None\n" + MPI_RESTART)
+    # 2 ranks -> 1 rank
+    mpi_runner(head + f"OUT = {str(tmp_path / 'b')!r}\nRESTART = False\nEND = 0.0006\n" + MPI_RESTART)
+    assert not list((tmp_path / "b" / "checkpoint").glob("rank*_of_0001.npz"))
+    run(case, tmp_path / "b", restart=True, quiet=True)
+    b = _rows(tmp_path / "b" / "timeseries.csv")
+    for rows in (a, b):
+        assert [r["step"] for r in rows] == [r["step"] for r in serial]
+        for rr, rs in zip(rows, serial):
+            assert rr["cells"] == rs["cells"]
+            for key in ("mass", "centroid_y", "velocity_y", "kinetic_energy"):
+                assert float(rr[key]) == pytest.approx(float(rs[key]), rel=1e-9, abs=1e-14), (rs["step"], key)
+
+
 # --- the distance of the band: thinned points, binned search ---------------------
 def _cloud(n: int, seed: int = 0) -> np.ndarray:
     """n points on a circle of radius 0.2 with a 0.01-wide jitter, z = 0."""
