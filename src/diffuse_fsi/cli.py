@@ -74,6 +74,9 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--end-time", type=float, default=None)
     st.add_argument("--out", default=None, help="output directory (default results/NAME-eps-study)")
     st.add_argument("--quiet", action="store_true")
+    tab = sub.add_parser("tabulate", help="the eps-study table and plot from existing run directories")
+    tab.add_argument("dirs", nargs="+", metavar="DIR")
+    tab.add_argument("--out", required=True, help="where study.csv, study.json, study.png go")
     plot = sub.add_parser("plot", help="rebuild the figures of a run directory from its files")
     plot.add_argument("dir")
     return parser
@@ -177,6 +180,19 @@ def _cmd_study(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_tabulate(args: argparse.Namespace) -> int:
+    from diffuse_fsi.config import ConfigError
+    from diffuse_fsi.study import format_table, tabulate_runs
+
+    try:
+        table = tabulate_runs([Path(d) for d in args.dirs], Path(args.out))
+    except (FileNotFoundError, ConfigError) as exc:
+        raise CLIError(str(exc)) from None
+    print(format_table(table))
+    print(f"wrote {args.out}/study.csv, study.json, study.png")
+    return 0
+
+
 def _cmd_plot(args: argparse.Namespace) -> int:
     from diffuse_fsi.io.figures import plot_run
 
@@ -245,6 +261,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _cmd_plot(args)
         if args.command == "study":
             return _cmd_study(args)
+        if args.command == "tabulate":
+            return _cmd_tabulate(args)
     except CLIError as exc:
         print(f"diffuse-fsi: error: {exc}", file=sys.stderr)
         return USAGE_ERROR

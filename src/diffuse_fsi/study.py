@@ -10,6 +10,8 @@ For each ε the case is run (``runner.run``) into ``OUT/eps_<ε>/`` with
 first contact time, lowest centroid height, rebound height, final position, ∫φ drift,
 and ``OUT/study.png`` plots centroid height and gap over time. Finished runs are
 reused (their ``timeseries.csv`` is read), so an interrupted study continues.
+``diffuse-fsi tabulate DIR... --out OUT`` (:func:`tabulate_runs`) builds the same
+table and plot from run directories made by hand (say, continued with another Δt).
 """
 
 from __future__ import annotations
@@ -118,17 +120,44 @@ def run_study(
                 run(case, rdir, restart=restart, end_time=end_time, quiet=quiet, comm=comm)
             except SubIterationError as exc:
                 status = f"failed at t = {exc.t:.6g}"
-        rows = _read(series) if series.exists() else []
-        # contact: the gap below one local mesh size, the band's h (else the base mesh's)
-        h = case.mesh.band_h if case.mesh.band_h > 0 else min(
-            (u - lo) / n for lo, u, n in zip(case.domain.lower, case.domain.upper, case.domain.cells)
-        )  # fmt: skip
-        entry: dict[str, Any] = {"eps": eps, "h_contact": h, "status": status, "dir": str(rdir)}
-        if rows:
-            entry.update(contact_metrics(rows, h))
-        table.append(entry)
+        table.append(_entry(case, rdir, status))
     if comm.rank == 0:
         write_outputs(out, table)
+    return table
+
+
+def _entry(case: Any, rdir: Path, status: str) -> dict[str, Any]:
+    """One row of the table: ε, the contact mesh size, status, and :func:`contact_metrics`."""
+    series = rdir / "timeseries.csv"
+    rows = _read(series) if series.exists() else []
+    # contact: the gap below one local mesh size, the band's h (else the base mesh's)
+    h = case.mesh.band_h if case.mesh.band_h > 0 else min(
+        (u - lo) / n for lo, u, n in zip(case.domain.lower, case.domain.upper, case.domain.cells)
+    )  # fmt: skip
+    entry: dict[str, Any] = {"eps": case.physics.eps, "h_contact": h, "status": status, "dir": str(rdir)}
+    if rows:
+        entry.update(contact_metrics(rows, h))
+    return entry
+
+
+def tabulate_runs(dirs: Sequence[Path], out: Path) -> list[dict[str, Any]]:
+    """The study's table and plot from existing run directories (each with its resolved
+    ``case.toml`` and ``timeseries.csv``), e.g. runs continued by hand with other
+    settings; rows by decreasing ε. A run short of its case's end time is reported as
+    ``stopped at t = …``."""
+    from diffuse_fsi.config import load_case
+
+    table = []
+    for rdir in map(Path, dirs):
+        if not (rdir / "case.toml").exists() or not (rdir / "timeseries.csv").exists():
+            raise FileNotFoundError(f"{rdir}: not a run directory (needs case.toml and timeseries.csv)")
+        case = load_case(rdir / "case.toml")
+        rows = _read(rdir / "timeseries.csv")
+        t_end = float(rows[-1]["t"]) if rows else 0.0
+        done = t_end >= case.time.end - 1e-9 * case.time.dt
+        table.append(_entry(case, rdir, "finished" if done else f"stopped at t = {t_end:.6g}"))
+    table.sort(key=lambda row: -row["eps"])
+    write_outputs(Path(out), table)
     return table
 
 

@@ -74,6 +74,19 @@ def test_study_cli_end_to_end(tmp_path):
     assert (out / "study.png").exists()
     with open(out / "study.csv", newline="") as fh:
         assert len(list(csv.DictReader(fh))) == 2
+    # the same table from the run directories (listed in another order), as for runs
+    # continued by hand: the same metrics; short of time.end, so "stopped"
+    tab = subprocess.run([sys.executable, "-m", "diffuse_fsi.cli", "tabulate", table[1]["dir"], table[0]["dir"],
+                          "--out", str(tmp_path / "tab")], capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert tab.returncode == 0, tab.stderr[-2000:]
+    again = json.loads((tmp_path / "tab" / "study.json").read_text())
+    assert [row["eps"] for row in again] == [0.12, 0.09]
+    for a, b in zip(again, table):
+        assert a["status"] == "stopped at t = 0.0004"
+        assert {k: v for k, v in a.items() if k != "status"} == {k: v for k, v in b.items() if k != "status"}
+    missing = subprocess.run([sys.executable, "-m", "diffuse_fsi.cli", "tabulate", str(tmp_path), "--out", str(out)],
+                             capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert missing.returncode == 2 and "not a run directory" in missing.stderr
     # bad input: one line, exit 2
     bad = subprocess.run([sys.executable, "-m", "diffuse_fsi.cli", "study", "falling-ball-case1", "--eps", "0.1,-1"],
                          capture_output=True, text=True, timeout=120)  # fmt: skip
