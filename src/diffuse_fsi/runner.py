@@ -78,39 +78,81 @@ class _Stopper:
 _GROUPS = (("ch", "W_ch"), ("B", "V_B"), ("ns", "W_ns"))
 
 
-def _dof_keys(V: Any) -> np.ndarray:
-    """A key per local dof of ``V`` (unrolled, owned and ghost) that does not depend on
-    the partition: (sub-space, component, x, y, z), as int64 rows with the coordinates
-    quantised to 1e-10 of the mesh extent (the same mesh gives the same keys on any
-    number of ranks)."""
+def _dof_places(V: Any) -> tuple[np.ndarray, np.ndarray]:
+    """Where each local dof of ``V`` (unrolled, owned and ghost) sits, independently of
+    the partition: (sub-space, component) as int rows, and its coordinates."""
     n_sub = V.num_sub_spaces if V.dofmap.index_map_bs == 1 else 0
-    bs_V = V.dofmap.index_map_bs
-    size = (V.dofmap.index_map.size_local + V.dofmap.index_map.num_ghosts) * bs_V
-    keys = np.zeros((size, 5), dtype=np.int64)
-    x = V.mesh.geometry.x
-    extent = float(V.mesh.comm.allreduce(float(np.ptp(x, axis=0).max()) if x.size else 0.0, op=MPI.MAX)) or 1.0
+    size = (V.dofmap.index_map.size_local + V.dofmap.index_map.num_ghosts) * V.dofmap.index_map_bs
+    ids = np.zeros((size, 2), dtype=np.int64)
+    coords = np.zeros((size, 3))
     parts = [(i, *V.sub(i).collapse()) for i in range(n_sub)] if n_sub else [(0, V, np.arange(size))]
     for i, Vi, dofs in parts:
         dofs = np.asarray(dofs).ravel()  # (collapse() returns it wrapped in a list)
         bs = Vi.dofmap.index_map_bs
-        coords = np.round(Vi.tabulate_dof_coordinates() / (1e-10 * extent)).astype(np.int64)
         j = np.arange(dofs.size)
-        keys[dofs] = np.column_stack([np.full(j.size, i), j % bs, coords[j // bs]])
-    return keys
+        ids[dofs] = np.column_stack([np.full(j.size, i), j % bs])
+        coords[dofs] = Vi.tabulate_dof_coordinates()[j // bs]
+    return ids, coords
 
 
-def _portable_keys(problem: Any, group: str, space: str) -> np.ndarray:
-    """:func:`_dof_keys` of one of the problem's spaces, computed once per problem (mesh)."""
-    cache = problem.__dict__.setdefault("_portable_keys", {})
+def _dof_places_cached(problem: Any, group: str, space: str) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_dof_places` of one of the problem's spaces, computed once per problem (mesh)."""
+    cache = problem.__dict__.setdefault("_dof_places", {})
     if group not in cache:
-        cache[group] = _dof_keys(getattr(problem, space))
+        cache[group] = _dof_places(getattr(problem, space))
     return cache[group]
+
+
+def _quantisation(problem: Any) -> tuple[list[float], float]:
+    """(origin, quantum) of the dof keys: the mesh's lower corner and 1e-9 of its extent
+    (keys fit in int32; dofs of one mesh are ≥ 1e-5 of the extent apart)."""
+    x = problem.mesh.geometry.x
+    comm = problem.comm
+    lo_local = x.min(axis=0) if x.size else np.full(3, np.inf)
+    hi_local = x.max(axis=0) if x.size else np.full(3, -np.inf)
+    lo = [comm.allreduce(float(v), op=MPI.MIN) for v in lo_local]
+    hi = [comm.allreduce(float(v), op=MPI.MAX) for v in hi_local]
+    return lo, 1e-9 * (max(h - low for h, low in zip(hi, lo)) or 1.0)
+
+
+def _keys(ids: np.ndarray, coords: np.ndarray, origin: Any, quantum: float, dtype: Any) -> np.ndarray:
+    q = np.round((coords - np.asarray(origin)) / quantum)
+    return np.ascontiguousarray(np.column_stack([ids, q]).astype(dtype))
 
 
 def _as_rows(keys: np.ndarray) -> np.ndarray:
     """Key rows as one comparable item each (for sorting and searching)."""
     keys = np.ascontiguousarray(keys)
     return keys.view(np.dtype((np.void, keys.dtype.itemsize * keys.shape[1]))).ravel()
+
+
+def _match(saved: np.ndarray, local: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For each local key row, its index in ``saved`` and whether one was found; a
+    coordinate that rounded to a neighbouring quantum on the other partition (an
+    ulp apart) is found by trying the ±1 neighbours of the unmatched rows."""
+    rows = _as_rows(saved)
+    order = np.argsort(rows)
+    sorted_rows = rows[order]
+
+    def lookup(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        r = _as_rows(keys)
+        pos = np.minimum(np.searchsorted(sorted_rows, r), rows.size - 1)
+        return order[pos], sorted_rows[pos] == r
+
+    index, ok = lookup(local)
+    if not ok.all():
+        import itertools
+
+        for offset in itertools.product((-1, 0, 1), repeat=local.shape[1] - 2):
+            todo = np.flatnonzero(~ok)
+            if todo.size == 0:
+                break
+            trial = local[todo].copy()
+            trial[:, 2:] += np.asarray(offset, dtype=local.dtype)
+            idx, hit = lookup(trial)
+            index[todo[hit]] = idx[hit]
+            ok[todo[hit]] = True
+    return index, ok
 
 
 class Checkpoint:
@@ -134,16 +176,19 @@ class Checkpoint:
         self.dir.mkdir(parents=True, exist_ok=True)
         arrays = {}
         portable = {}
+        origin, quantum = _quantisation(problem)
         for group, space in _GROUPS:
             levels = getattr(problem, group)
             V = getattr(problem, space)
             n_owned = V.dofmap.index_map.size_local * V.dofmap.index_map_bs
-            portable[f"keys_{group}"] = _portable_keys(problem, group, space)[:n_owned]
+            ids, coords = _dof_places_cached(problem, group, space)
+            portable[f"keys_{group}"] = _keys(ids[:n_owned], coords[:n_owned], origin, quantum, np.int32)
             for key in ("n", "nm1"):
                 arrays[f"{group}_{key}"] = levels[key].x.array
                 portable[f"{group}_{key}"] = levels[key].x.array[:n_owned]
         meta = {"step": step, "t": t, "dt_prev": problem.dt_prev, "mass_target": problem.mass_target,
-                "next_dt": controller[0], "easy_steps": controller[1]}  # fmt: skip
+                "next_dt": controller[0], "easy_steps": controller[1],
+                "key_origin": origin, "key_quantum": quantum}  # fmt: skip
         points = problem.mesh_points
         if points is not None and self.comm.rank == 0:
             # the interface points the current mesh was built from (diffuse_fsi.remesh)
@@ -225,22 +270,25 @@ class Checkpoint:
     def _load_portable(self, problem: Any, size: int) -> dict[str, Any]:
         """Values written on ``size`` ranks, matched to this partition by dof key."""
         files = [np.load(self._portable(r, size)) for r in range(size)]
+        meta = json.loads(str(files[0]["meta"]))
+        if "key_quantum" in meta:
+            origin, quantum = meta["key_origin"], meta["key_quantum"]
+        else:  # the first portable checkpoints: origin 0, 1e-10 of the extent, int64
+            origin, quantum = [0.0, 0.0, 0.0], 0.1 * _quantisation(problem)[1]
         for group, space in _GROUPS:
             levels = getattr(problem, group)
-            saved = _as_rows(np.concatenate([f[f"keys_{group}"] for f in files]))
-            order = np.argsort(saved)
-            local = _as_rows(_portable_keys(problem, group, space))
-            pos = np.minimum(np.searchsorted(saved[order], local), saved.size - 1)
-            found = order[pos]
-            missing = int(self.comm.allreduce(int(np.count_nonzero(saved[found] != local)), op=MPI.SUM))
+            saved = np.concatenate([f[f"keys_{group}"] for f in files])
+            ids, coords = _dof_places_cached(problem, group, space)
+            found, ok = _match(saved, _keys(ids, coords, origin, quantum, saved.dtype))
+            missing = int(self.comm.allreduce(int(np.count_nonzero(~ok)), op=MPI.SUM))
             imap = getattr(problem, space).dofmap.index_map
             n_global = imap.size_global * getattr(problem, space).dofmap.index_map_bs
-            if missing or saved.size != n_global:
-                raise self._mismatch(f"{group}: {saved.size} values saved, {n_global} dofs here, {missing} unmatched")
+            if missing or saved.shape[0] != n_global:
+                raise self._mismatch(f"{group}: {saved.shape[0]} values saved, {n_global} dofs here, {missing} unmatched")
             for key in ("n", "nm1"):
                 values = np.concatenate([f[f"{group}_{key}"] for f in files])
                 levels[key].x.array[:] = values[found]
-        return json.loads(str(files[0]["meta"]))
+        return meta
 
 
 class FieldWriter:

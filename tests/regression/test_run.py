@@ -171,3 +171,30 @@ def test_courant_cap_limits_the_step(tmp_path):
     v[far[:, 0]] = 10.0
     assert problem.convective_dt(0.5, "interface") == math.inf
     assert problem.convective_dt(0.5) == pytest.approx(0.5 * h / 10.0, rel=1e-12)
+
+
+def test_portable_keys_match_across_a_rounding_boundary():
+    """Dof coordinates computed on another partition can differ by an ulp; where that
+    straddles a quantum the key rounds to the neighbouring one, and the ±1 neighbour
+    search still pairs each dof with its own saved value (and no other)."""
+    import numpy as np
+
+    from diffuse_fsi.runner import _keys, _match
+
+    rng = np.random.default_rng(1)
+    quantum = 1e-9
+    coords = np.column_stack([rng.integers(0, 10**6, 500) * 1e-6, rng.integers(0, 10**6, 500) * 1e-6, np.zeros(500)])
+    ids = np.column_stack([rng.integers(0, 2, 500), rng.integers(0, 3, 500)])
+    saved = _keys(ids, coords, [0.0, 0.0, 0.0], quantum, np.int32)
+    order = rng.permutation(500)  # another partition: another order
+    local = saved[order].copy()
+    local[:40, 2] += 1  # x rounded to the next quantum up
+    local[40:80, 3] -= 1  # y to the one below
+    local[80:90, 2:4] += 1  # both
+    index, ok = _match(saved, local)
+    assert ok.all()
+    assert (index == order).all()
+    # a dof that is not in the checkpoint is reported, not matched to a neighbour's value
+    far = local.copy()
+    far[0, 2] += 5
+    assert not _match(saved, far)[1][0]
