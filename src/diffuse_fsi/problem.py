@@ -651,10 +651,11 @@ class FSIProblem:
             out[name] = float(diff / max(norm, self.increment_floor))
         return out
 
-    # --- Aitken relaxation (scheme.RelaxableProblem) -----------------------
+    # --- Aitken / Anderson acceleration (scheme.RelaxableProblem, AcceleratedProblem)
     def _build_relaxation(self) -> None:
-        """(levels, owned dof indices) of the unknowns Aitken relaxes: φ and m, B, v
-        (not p, which is not an input of the sweep)."""
+        """(levels, owned dof indices) of the unknowns the acceleration acts on: φ and m,
+        B, v (not p, which is not an input of the sweep)."""
+        self._iterate_scales: list[float] | None = None  # Anderson's, fixed within a step
 
         def owned(V: fem.FunctionSpace) -> int:
             return V.dofmap.index_map.size_local * V.dofmap.index_map_bs
@@ -665,14 +666,19 @@ class FSIProblem:
         n_ns = owned(self.W_ns)
         self._relax_blocks.append((self.ns, np.sort(self.map_v[self.map_v < n_ns])))
 
-    def sweep_residual(self) -> np.ndarray:
-        """r = z̃_{κ+1} − z_κ on owned dofs, each field scaled by 1/‖z̃_{κ+1}‖ (ℓ²)."""
-        parts = []
+    def _block_scales(self) -> list[float]:
+        """1/‖z̃_{κ+1}‖ (ℓ², with the increment floor) of each relaxed field."""
+        scales = []
         for levels, idx in self._relax_blocks:
             new = levels["new"].x.array[idx]
             norm = np.sqrt(self.comm.allreduce(float(new @ new), op=MPI.SUM))
-            parts.append((new - levels["prev"].x.array[idx]) / max(norm, self.increment_floor))
-        return np.concatenate(parts)
+            scales.append(1.0 / max(norm, self.increment_floor))
+        return scales
+
+    def sweep_residual(self) -> np.ndarray:
+        """r = z̃_{κ+1} − z_κ on owned dofs, each field scaled by 1/‖z̃_{κ+1}‖ (ℓ²)."""
+        blocks = zip(self._relax_blocks, self._block_scales())
+        return np.concatenate([(lv["new"].x.array[i] - lv["prev"].x.array[i]) * c for (lv, i), c in blocks])
 
     def inner(self, a: np.ndarray, b: np.ndarray) -> float:
         return float(self.comm.allreduce(float(a @ b), op=MPI.SUM))
@@ -689,13 +695,8 @@ class FSIProblem:
         """(z_κ, z̃_{κ+1}) on the owned dofs of φ, m, B and v, each field scaled by
         1/‖z̃‖ (ℓ²) of the first sweep of the step (fixed within the step, so that
         Anderson mixes differences in one set of coordinates)."""
-        if getattr(self, "_iterate_scales", None) is None:
-            scales = []
-            for levels, idx in self._relax_blocks:
-                new = levels["new"].x.array[idx]
-                norm = np.sqrt(self.comm.allreduce(float(new @ new), op=MPI.SUM))
-                scales.append(1.0 / max(norm, self.increment_floor))
-            self._iterate_scales = scales
+        if self._iterate_scales is None:
+            self._iterate_scales = self._block_scales()
         blocks = list(zip(self._relax_blocks, self._iterate_scales))
         prev = [levels["prev"].x.array[idx] * c for (levels, idx), c in blocks]
         new = [levels["new"].x.array[idx] * c for (levels, idx), c in blocks]

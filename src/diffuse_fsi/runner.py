@@ -78,28 +78,33 @@ class _Stopper:
 _GROUPS = (("ch", "W_ch"), ("B", "V_B"), ("ns", "W_ns"))
 
 
-def _dof_places(V: Any) -> tuple[np.ndarray, np.ndarray]:
-    """Where each local dof of ``V`` (unrolled, owned and ghost) sits, independently of
-    the partition: (sub-space, component) as int rows, and its coordinates."""
-    n_sub = V.num_sub_spaces if V.dofmap.index_map_bs == 1 else 0
-    size = (V.dofmap.index_map.size_local + V.dofmap.index_map.num_ghosts) * V.dofmap.index_map_bs
-    ids = np.zeros((size, 2), dtype=np.int64)
-    coords = np.zeros((size, 3))
-    parts = [(i, *V.sub(i).collapse()) for i in range(n_sub)] if n_sub else [(0, V, np.arange(size))]
-    for i, Vi, dofs in parts:
-        dofs = np.asarray(dofs).ravel()  # (collapse() returns it wrapped in a list)
-        bs = Vi.dofmap.index_map_bs
-        j = np.arange(dofs.size)
-        ids[dofs] = np.column_stack([np.full(j.size, i), j % bs])
-        coords[dofs] = Vi.tabulate_dof_coordinates()[j // bs]
-    return ids, coords
+def _subspaces(problem: Any, group: str) -> list[tuple[int, Any, np.ndarray]]:
+    """(index, collapsed space, dofs in the group's space) of each field of a group:
+    the problem's own collapsed sub-spaces and maps."""
+    if group == "ch":
+        return [(0, problem.V_phi, problem.map_phi), (1, problem.V_m, problem.map_m)]
+    if group == "ns":
+        return [(0, problem.V_v, problem.map_v), (1, problem.V_p, problem.map_p)]
+    imap, bs = problem.V_B.dofmap.index_map, problem.V_B.dofmap.index_map_bs
+    return [(0, problem.V_B, np.arange((imap.size_local + imap.num_ghosts) * bs))]
 
 
-def _dof_places_cached(problem: Any, group: str, space: str) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`_dof_places` of one of the problem's spaces, computed once per problem (mesh)."""
+def _dof_places(problem: Any, group: str, space: str) -> tuple[np.ndarray, np.ndarray]:
+    """Where each local dof (unrolled, owned and ghost) of a group's space sits,
+    independently of the partition: (sub-space, component) as int rows, and its
+    coordinates; computed once per problem (mesh)."""
     cache = problem.__dict__.setdefault("_dof_places", {})
     if group not in cache:
-        cache[group] = _dof_places(getattr(problem, space))
+        V = getattr(problem, space)
+        size = (V.dofmap.index_map.size_local + V.dofmap.index_map.num_ghosts) * V.dofmap.index_map_bs
+        ids = np.zeros((size, 2), dtype=np.int64)
+        coords = np.zeros((size, 3))
+        for i, Vi, dofs in _subspaces(problem, group):
+            bs = Vi.dofmap.index_map_bs
+            j = np.arange(dofs.size)
+            ids[dofs] = np.column_stack([np.full(j.size, i), j % bs])
+            coords[dofs] = Vi.tabulate_dof_coordinates()[j // bs]
+        cache[group] = (ids, coords)
     return cache[group]
 
 
@@ -181,7 +186,7 @@ class Checkpoint:
             levels = getattr(problem, group)
             V = getattr(problem, space)
             n_owned = V.dofmap.index_map.size_local * V.dofmap.index_map_bs
-            ids, coords = _dof_places_cached(problem, group, space)
+            ids, coords = _dof_places(problem, group, space)
             portable[f"keys_{group}"] = _keys(ids[:n_owned], coords[:n_owned], origin, quantum, np.int32)
             for key in ("n", "nm1"):
                 arrays[f"{group}_{key}"] = levels[key].x.array
@@ -230,10 +235,6 @@ class Checkpoint:
                     out.append((steps.pop(), 0, f"portable:{size}"))
         return out
 
-    def exists(self) -> bool:
-        found = bool(self._candidates()) if self.comm.rank == 0 else False
-        return bool(self.comm.bcast(found, root=0))
-
     def load(self, problem: Any) -> tuple[int, float, tuple[float | None, int]]:
         choice = max(self._candidates(), default=None) if self.comm.rank == 0 else None
         choice = self.comm.bcast(choice, root=0)
@@ -278,7 +279,7 @@ class Checkpoint:
         for group, space in _GROUPS:
             levels = getattr(problem, group)
             saved = np.concatenate([f[f"keys_{group}"] for f in files])
-            ids, coords = _dof_places_cached(problem, group, space)
+            ids, coords = _dof_places(problem, group, space)
             found, ok = _match(saved, _keys(ids, coords, origin, quantum, saved.dtype))
             missing = int(self.comm.allreduce(int(np.count_nonzero(~ok)), op=MPI.SUM))
             imap = getattr(problem, space).dofmap.index_map
