@@ -4,7 +4,12 @@ checkpoints. The time loop is the scheme's generator; everything here consumes i
 Output directory layout::
 
     case.toml            the resolved case (defaults < file < --set), reloadable
-    timeseries.csv       one row per step (t, sub-iterations, mass, centroid, gap, energies, ...)
+    timeseries.csv       one row per step (t, sub-iterations, mass, centroid, gap, energies, ...,
+                         wall_s: the wall time since the previous row)
+    remesh.csv           one row per remesh (cells, cost), appended as it happens
+    cuts.log             one line per step whose Δt was cut
+    timings.json         wall time per phase (setup, assembly, solves, remesh, output) and per
+                         run segment, summed over restarts; rewritten at every checkpoint
     fields/*.bp          VTX (ParaView) time series of v, p, (φ, m), B on the output cadence
     snapshots/*.npz      φ and v at the snapshot times, per rank (figures are built from these)
     checkpoint/          every time level the scheme needs (n and n−1), the step and time
@@ -389,25 +394,37 @@ def run(
     t_wall = time.perf_counter()
     ckpt = Checkpoint(out / "checkpoint", comm)
     remesh_every = case.mesh.remesh_every
-    points = ckpt.load_points() if (restart and remesh_every) else None
-    if points is not None:
-        from diffuse_fsi import remesh
+    with timer("setup", "build"):
+        points = ckpt.load_points() if (restart and remesh_every) else None
+        if points is not None:
+            from diffuse_fsi import remesh
 
-        problem = build_problem(case, comm, msh=remesh.adapted_mesh(case, points, comm), timer=timer)
-    else:
-        problem = build_problem(case, comm, timer=timer)
-    problem.mesh_points = points
-    diagnostics = Diagnostics(problem)
+            problem = build_problem(case, comm, msh=remesh.adapted_mesh(case, points, comm), timer=timer)
+        else:
+            problem = build_problem(case, comm, timer=timer)
+        problem.mesh_points = points
+        diagnostics = Diagnostics(problem)
     step0, t0 = 0, 0.0
     controller: tuple[float | None, int] = (None, 0)  # step controller state, kept across restarts and remeshes
     csv_path = out / "timeseries.csv"
     if restart:
-        step0, t0, controller = ckpt.load(problem)
+        with timer("setup", "restart_load"):
+            step0, t0, controller = ckpt.load(problem)
         if root:
             _record_restart(out, case, step0, t0)
-            if csv_path.exists():
-                _truncate_csv(csv_path, step0)
+            # the logs continue from the checkpoint: what a stopped or killed run wrote
+            # after it is redone
+            for path in (csv_path, out / "remesh.csv"):
+                if path.exists():
+                    _truncate_csv(path, step0)
+            _truncate_cuts_log(out / "cuts.log", step0)
     t_end = case.time.end if end_time is None else end_time
+    timings = _Timings(out / "timings.json", timer, comm, step0, t_wall, carry=restart)
+
+    def save_checkpoint() -> None:
+        with timer("output", "checkpoint"):
+            ckpt.save(problem, step, t, controller)
+        timings.write(step)
 
     def field_writer(step: int) -> FieldWriter | None:
         if not case.output.fields:
@@ -419,24 +436,25 @@ def run(
     snapshots = sorted(case.output.snapshots)
     snap_done = {s for s in snapshots if s < t0 - 1e-12}
     stopper = _Stopper(out, comm)
-    csv_file = None
-    csv_writer = None
+    series = _CsvLog(csv_path, fresh=step0 == 0) if root else None
+    remesh_log = _CsvLog(out / "remesh.csv", fresh=step0 == 0) if root else None
     bar = None
     iters: list[int] = []
     mass0 = problem.mass_target
-    remesh_log: list[dict[str, float]] = []
     if step0 == 0:
-        if writer is not None:
-            writer.write(0.0)
-        if 0.0 in snapshots:
-            write_snapshot(problem, out / "snapshots", 0.0, 0)
-            snap_done.add(0.0)
+        with timer("output", "fields"):
+            if writer is not None:
+                writer.write(0.0)
+            if 0.0 in snapshots:
+                write_snapshot(problem, out / "snapshots", 0.0, 0)
+                snap_done.add(0.0)
     if root and not quiet:
         from tqdm import tqdm
 
         bar = tqdm(total=max(int(round((t_end - t0) / case.time.dt)), 0), unit="step", desc=case.case.name)
     step, t = step0, t0
     stopped = False
+    t_row = time.perf_counter()  # wall_s of a row: the time since the previous row
     # the Courant cap (time.cfl); reads the current problem, which a remesh replaces
     cfl_limit = (lambda: problem.convective_dt(case.time.cfl, case.time.cfl_where)) if case.time.cfl > 0 else None
     try:
@@ -455,11 +473,14 @@ def run(
                 iters.append(info.subiterations)
                 row = {"step": info.step, "t": info.t, "dt": info.dt, "subiterations": info.subiterations,
                        "status": info.status, "cuts": info.cuts}  # fmt: skip
-                row.update(diagnostics(info.dt))
-                row["mass_drift_rel"] = (row["mass"] - mass0) / abs(mass0) if mass0 else row["mass"] - mass0
-                row["cells"] = problem.mesh.topology.index_map(problem.mesh.topology.dim).size_global
-                row["max_speed"] = _max_speed(problem)
-                row["max_trB"] = _max_trace_B(problem)
+                with timer("output", "diagnostics"):
+                    row.update(diagnostics(info.dt))
+                    row["mass_drift_rel"] = (row["mass"] - mass0) / abs(mass0) if mass0 else row["mass"] - mass0
+                    row["cells"] = problem.mesh.topology.index_map(problem.mesh.topology.dim).size_global
+                    row["max_speed"] = _max_speed(problem)
+                    row["max_trB"] = _max_trace_B(problem)
+                now = time.perf_counter()
+                row["wall_s"], t_row = now - t_row, now
                 if info.cuts and root:
                     # every cut is logged (and is in the dt/cuts columns of timeseries.csv)
                     msg = f"step {info.step}: dt cut {info.cuts} time(s) to {info.dt:.4g} at t = {info.t - info.dt:.6g}"
@@ -467,27 +488,21 @@ def run(
                         fh.write(msg + "\n")
                     if bar is not None:
                         bar.write(msg)
-                if root:
-                    if csv_writer is None:
-                        new = not csv_path.exists() or step0 == 0
-                        csv_file = open(csv_path, "w" if new else "a", newline="")
-                        csv_writer = csv.DictWriter(csv_file, fieldnames=list(row))
-                        if new:
-                            csv_writer.writeheader()
-                    csv_writer.writerow(row)
-                    csv_file.flush()  # type: ignore[union-attr]
-                if writer is not None and case.output.fields_every and step % case.output.fields_every == 0:
-                    writer.write(t)
-                for s in snapshots:
-                    if s not in snap_done and t >= s - 0.5 * info.dt:
-                        write_snapshot(problem, out / "snapshots", t, step)
-                        snap_done.add(s)
+                if series is not None:
+                    series.append(row)
+                with timer("output", "fields"):
+                    if writer is not None and case.output.fields_every and step % case.output.fields_every == 0:
+                        writer.write(t)
+                    for s in snapshots:
+                        if s not in snap_done and t >= s - 0.5 * info.dt:
+                            write_snapshot(problem, out / "snapshots", t, step)
+                            snap_done.add(s)
                 remesh_now = bool(remesh_every) and step % remesh_every == 0 and t < t_end - 1e-9 * case.time.dt
                 if remesh_now:
                     # the checkpoint of this step is written on the new mesh, after the transfer
                     break
                 if case.output.checkpoint_every and step % case.output.checkpoint_every == 0:
-                    ckpt.save(problem, step, t, controller)
+                    save_checkpoint()
                 if bar is not None:
                     bar.set_postfix(t=f"{t:.4g}", subit=info.subiterations, gap=f"{row.get('gap_bottom', float('nan')):.3g}")
                     bar.update(1)
@@ -495,24 +510,26 @@ def run(
                 if remesh_now and bar is not None:
                     bar.update(1)
                 if remesh_now:
-                    ckpt.save(problem, step, t, controller)
+                    save_checkpoint()
                     stopped = True
                 break
             problem, entry = _remesh(case, problem, comm, timer)
             entry.update(step=step, t=t)
-            remesh_log.append(entry)
-            diagnostics = Diagnostics(problem)
-            if writer is not None:
-                writer.close()
-                writer = field_writer(step)
+            if remesh_log is not None:
+                remesh_log.append(entry)
+            with timer("output", "fields"):
+                diagnostics = Diagnostics(problem)
+                if writer is not None:
+                    writer.close()
+                    writer = field_writer(step)
             if case.output.checkpoint_every and step % case.output.checkpoint_every == 0:
-                ckpt.save(problem, step, t, controller)
+                save_checkpoint()
             if bar is not None:
                 bar.set_postfix(t=f"{t:.4g}", cells=entry["cells"])
                 bar.update(1)
         stopped = stopped or stopper.flag or t < t_end - 1e-9 * case.time.dt
     except SubIterationError as exc:
-        ckpt.save(problem, step, t, controller)  # the last accepted state
+        save_checkpoint()  # the last accepted state
         if root:
             (out / "FAILED").write_text(str(exc) + "\n")
         raise
@@ -520,21 +537,12 @@ def run(
         stopper.restore()
         if bar is not None:
             bar.close()
-        if csv_file is not None:
-            csv_file.close()
+        for log in (series, remesh_log):
+            if log is not None:
+                log.close()
         if writer is not None:
             writer.close()
-        if root and remesh_log:
-            log = out / "remesh.csv"
-            new = not log.exists() or step0 == 0
-            with open(log, "w" if new else "a", newline="") as fh:
-                w = csv.DictWriter(fh, fieldnames=list(remesh_log[0]))
-                if new:
-                    w.writeheader()
-                w.writerows(remesh_log)
-    ckpt.save(problem, step, t, controller)
-    if root:
-        (out / "timings.json").write_text(json.dumps(timer.as_dict(), indent=2))
+    save_checkpoint()
     if case.output.figures and root and problem.dim == 2:
         from diffuse_fsi.io.figures import plot_run
 
@@ -575,18 +583,21 @@ def _remesh(case: Case, problem: Any, comm: MPI.Comm, timer: PhaseTimer) -> tupl
     from diffuse_fsi.cases import build_problem
 
     t0 = time.perf_counter()
-    points = remesh.interface_points(problem)
-    msh = remesh.adapted_mesh(case, points, comm)
+    with timer("remesh", "mesh"):
+        points = remesh.interface_points(problem)
+        msh = remesh.adapted_mesh(case, points, comm)
     t1 = time.perf_counter()
-    new = build_problem(case, comm, msh=msh, timer=timer)
+    with timer("remesh", "build"):
+        new = build_problem(case, comm, msh=msh, timer=timer)
     t2 = time.perf_counter()
-    defects = remesh.transfer(problem, new)
-    # free the old mesh's factors and fields now: left to the garbage collector, the
-    # old problems' reference cycles outlive many remeshes (measured at the paper's
-    # resolution on 2 ranks: +0.8 GB per rank per remesh)
-    problem.destroy()
-    gc.collect()
-    new.mesh_points = points
+    with timer("remesh", "transfer"):
+        defects = remesh.transfer(problem, new)
+        # free the old mesh's factors and fields now: left to the garbage collector, the
+        # old problems' reference cycles outlive many remeshes (measured at the paper's
+        # resolution on 2 ranks: +0.8 GB per rank per remesh)
+        problem.destroy()
+        gc.collect()
+        new.mesh_points = points
     t3 = time.perf_counter()
     tdim = msh.topology.dim
     return new, {
@@ -643,11 +654,123 @@ def _record_restart(out: Path, case: Case, step: int, t: float) -> None:
 
 
 def _truncate_csv(path: Path, step: int) -> None:
+    """Keep the rows of steps ≤ ``step`` (the header too when none is left)."""
     with open(path, newline="") as fh:
-        rows = list(csv.DictReader(fh))
-        fields = rows[0].keys() if rows else []
+        reader = csv.DictReader(fh)
+        rows = list(reader)
+        fields = list(reader.fieldnames or [])
     keep = [r for r in rows if int(r["step"]) <= step]
     with open(path, "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(fields))
+        w = csv.DictWriter(fh, fieldnames=fields)
         w.writeheader()
         w.writerows(keep)
+
+
+def _truncate_cuts_log(path: Path, step: int) -> None:
+    """Drop the lines ``step N: ...`` of steps N > ``step``."""
+    if not path.exists():
+        return
+    lines = path.read_text().splitlines(keepends=True)
+    path.write_text("".join(ln for ln in lines if not (ln.startswith("step ") and int(ln[5:].split(":")[0]) > step)))
+
+
+class _CsvLog:
+    """A CSV file that grows one row at a time, flushed at once, so that a run killed
+    at any point keeps every row it had written. Appending to the file of an earlier
+    run segment whose header lacks columns of the new rows (written by an older
+    version) rewrites it once with the union of the columns, blank where unknown."""
+
+    def __init__(self, path: Path, *, fresh: bool) -> None:
+        self.path = path
+        self.fresh = fresh or not path.exists() or path.stat().st_size == 0
+        self._fh: Any = None
+        self._writer: csv.DictWriter | None = None
+
+    def append(self, row: dict[str, Any]) -> None:
+        if self._writer is None:
+            fields = list(row)
+            if not self.fresh:
+                with open(self.path, newline="") as fh:
+                    reader = csv.DictReader(fh)
+                    old_fields = list(reader.fieldnames or [])
+                    old_rows = list(reader)
+                fields = old_fields + [k for k in row if k not in old_fields]
+                if fields != old_fields:
+                    with open(self.path, "w", newline="") as fh:
+                        w = csv.DictWriter(fh, fieldnames=fields, restval="")
+                        w.writeheader()
+                        w.writerows(old_rows)
+            self._fh = open(self.path, "w" if self.fresh else "a", newline="")
+            self._writer = csv.DictWriter(self._fh, fieldnames=fields, restval="")
+            if self.fresh:
+                self._writer.writeheader()
+        self._writer.writerow(row)
+        self._fh.flush()
+
+    def close(self) -> None:
+        if self._fh is not None:
+            self._fh.close()
+            self._fh = None
+
+
+class _Timings:
+    """``timings.json``: the wall time of a run, per phase (rank 0's clock) and per
+    segment (each start or restart), summed over the segments. Written with every
+    checkpoint, so that it covers exactly the steps a restart keeps::
+
+        {"wall_s": ..., "steps": ..., "phases": {group: {phase: s}},
+         "segments": [{"from_step", "to_step", "ranks", "setup_s", "wall_s", "phases"}, ...]}
+
+    The groups are the sub-problems (assemble / solve / other), ``scheme``,
+    ``extrapolation``, ``mass_correction``, ``setup`` (build, restart_load),
+    ``remesh`` (mesh, build, transfer) and ``output`` (diagnostics, fields,
+    checkpoint). The form compilation, listed as ``compile`` per sub-problem, happens
+    inside ``setup.build`` and ``remesh.build``; the mass correction of a transfer
+    inside ``remesh.transfer``. A ``timings.json`` of an older version (the phases of
+    its last segment only) is kept under ``"earlier_unsummed"``, not added in."""
+
+    def __init__(self, path: Path, timer: PhaseTimer, comm: MPI.Comm, step0: int, t_wall: float, *, carry: bool) -> None:
+        self.path = path
+        self.timer = timer
+        self.root = comm.rank == 0
+        self.ranks = comm.size
+        self.step0 = step0
+        self.t_wall = t_wall
+        self.segments: list[dict[str, Any]] = []
+        self.earlier: dict[str, Any] | None = None
+        if carry and self.root and path.exists():
+            try:
+                old = json.loads(path.read_text())
+            except json.JSONDecodeError:
+                old = {}
+            if "segments" in old:
+                # the segments up to the checkpoint this restart continues from
+                self.segments = [s for s in old["segments"] if s["to_step"] <= step0]
+                self.earlier = old.get("earlier_unsummed")
+            elif old:
+                self.earlier = old
+
+    def write(self, step: int) -> None:
+        if not self.root:
+            return
+        phases = self.timer.as_dict()
+        segment = {"from_step": self.step0, "to_step": step, "ranks": self.ranks,
+                   "setup_s": sum(phases.get("setup", {}).values()),
+                   "wall_s": time.perf_counter() - self.t_wall, "phases": phases}  # fmt: skip
+        segments = [*self.segments, segment]
+        data: dict[str, Any] = {"wall_s": sum(s["wall_s"] for s in segments), "steps": step,
+                                "phases": _sum_phases(s["phases"] for s in segments), "segments": segments}  # fmt: skip
+        if self.earlier is not None:
+            data["earlier_unsummed"] = self.earlier
+        tmp = self.path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(data, indent=1))
+        tmp.replace(self.path)
+
+
+def _sum_phases(items: Any) -> dict[str, dict[str, float]]:
+    total: dict[str, dict[str, float]] = {}
+    for phases in items:
+        for group, d in phases.items():
+            for phase, s in d.items():
+                total.setdefault(group, {})[phase] = total.get(group, {}).get(phase, 0.0) + s
+    return total

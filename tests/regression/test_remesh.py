@@ -5,6 +5,7 @@ remesh continues exactly as the uninterrupted run."""
 from __future__ import annotations
 
 import csv
+import json
 import math
 from pathlib import Path
 
@@ -90,18 +91,47 @@ def test_band_follows_the_interface(tmp_path):
 def test_restart_across_a_remesh_equals_uninterrupted(tmp_path):
     """Stop at step 3 (after the remesh of step 2), restart, run to step 6 (another
     remesh at 4): the time series equals the uninterrupted run's to 1e-10
-    (measured 4e-14)."""
+    (measured 4e-14).
+
+    The logs of a run killed after its checkpoint: the rows it wrote past the
+    checkpoint (here forged: steps 4–5 in timeseries.csv, remesh.csv and cuts.log)
+    are dropped at the restart and redone once, and a timeseries.csv of an older
+    version without the wall_s column gains it (blank in its old rows).
+    timings.json sums the two segments."""
     case = _case(["time.end=0.0012"])
     run(case, tmp_path / "full", quiet=True)
-    run(case, tmp_path / "part", end_time=0.0006, quiet=True)
-    run(case, tmp_path / "part", restart=True, quiet=True)
-    a, b = _rows(tmp_path / "full" / "timeseries.csv"), _rows(tmp_path / "part" / "timeseries.csv")
+    part = tmp_path / "part"
+    run(case, part, end_time=0.0006, quiet=True)
+    first = json.loads((part / "timings.json").read_text())
+    rows = _rows(part / "timeseries.csv")
+    assert all(float(r["wall_s"]) > 0.0 for r in rows)
+    fields = [k for k in rows[0] if k != "wall_s"]
+    with open(part / "timeseries.csv", "w", newline="") as fh:  # an older version's file ...
+        w = csv.DictWriter(fh, fieldnames=fields, extrasaction="ignore")
+        w.writeheader()
+        w.writerows(rows + [{**rows[-1], "step": "4"}, {**rows[-1], "step": "5"}])  # ... killed after step 5
+    remeshes = _rows(part / "remesh.csv")
+    with open(part / "remesh.csv", "a", newline="") as fh:
+        csv.DictWriter(fh, fieldnames=list(remeshes[0])).writerow({**remeshes[0], "step": "4"})
+    (part / "cuts.log").write_text("step 1: dt cut 1 time(s) to 1e-4 at t = 0\nstep 5: dt cut 1 time(s) to 1e-4 at t = 0.0008\n")
+    run(case, part, restart=True, quiet=True)
+    a, b = _rows(tmp_path / "full" / "timeseries.csv"), _rows(part / "timeseries.csv")
     assert [r["step"] for r in b] == [str(i) for i in range(1, 7)]
     for ra, rb in zip(a, b):
         assert ra["cells"] == rb["cells"]
         for key in ("mass", "centroid_y", "velocity_y", "kinetic_energy"):
             assert float(rb[key]) == pytest.approx(float(ra[key]), rel=1e-10, abs=1e-14), (ra["step"], key)
-    assert (tmp_path / "part" / "checkpoint" / "mesh_points.npy").exists()
+    assert (part / "checkpoint" / "mesh_points.npy").exists()
+    assert list(b[0])[-1] == "wall_s" and [r["wall_s"] == "" for r in b] == [True] * 3 + [False] * 3
+    assert [r["step"] for r in _rows(part / "remesh.csv")] == [r["step"] for r in _rows(tmp_path / "full" / "remesh.csv")] == ["2", "4"]
+    assert (part / "cuts.log").read_text() == "step 1: dt cut 1 time(s) to 1e-4 at t = 0\n"
+    timings = json.loads((part / "timings.json").read_text())
+    assert [(s["from_step"], s["to_step"]) for s in timings["segments"]] == [(0, 3), (3, 6)]
+    assert timings["segments"][0] == first["segments"][0]
+    assert timings["wall_s"] == pytest.approx(sum(s["wall_s"] for s in timings["segments"]), rel=1e-12)
+    solve = timings["phases"]["navier_stokes"]["solve"]
+    assert solve == pytest.approx(sum(s["phases"]["navier_stokes"]["solve"] for s in timings["segments"]), rel=1e-12)
+    assert timings["phases"]["remesh"]["transfer"] > 0.0 and timings["phases"]["setup"]["restart_load"] > 0.0
 
 
 @pytest.mark.parametrize(

@@ -4,6 +4,7 @@ mass conservation with the mass correction, the resolution check."""
 from __future__ import annotations
 
 import csv
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -88,6 +89,16 @@ def test_cli_smoke_and_errors(tmp_path):
     assert len(_rows(out / "timeseries.csv")) == 2
     assert (out / "figures" / "phi_snapshots.png").exists()
     assert (out / "fields" / "velocity.bp").exists()
+    # the run's cost from its files (bench/run_cost.py): every step timed, within the run's wall time
+    bench = Path(__file__).resolve().parents[2] / "bench" / "run_cost.py"
+    proc = subprocess.run([sys.executable, str(bench), str(out), "--json", str(tmp_path / "cost.json")],
+                          capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    cost = json.loads((tmp_path / "cost.json").read_text())
+    assert cost["steps"] == cost["timed_steps"] == 2 and cost["t_end"] == pytest.approx(0.0004)
+    assert 0.0 < cost["step_wall_s_sum"] < cost["wall_s"]
+    assert [(s["from_step"], s["to_step"], s["ranks"]) for s in cost["segments"]] == [(0, 2, 1)]
+    assert cost["phases_s"]["solve"] > 0.0 and cost["phases_s"]["setup"] > 0.0
     # bad input: one line, exit 2, nothing computed
     for args, needle in (
         (["run", "no-such-case"], "unknown case"),
