@@ -473,6 +473,9 @@ def run(
                 iters.append(info.subiterations)
                 row = {"step": info.step, "t": info.t, "dt": info.dt, "subiterations": info.subiterations,
                        "status": info.status, "cuts": info.cuts}  # fmt: skip
+                # the cost of failed attempts (cut steps, the exact retry of frozen operators)
+                row["sweeps_total"] = info.sweeps_total
+                row["exact_retry"] = int(info.exact_retry)
                 with timer("output", "diagnostics"):
                     row.update(diagnostics(info.dt))
                     row["mass_drift_rel"] = (row["mass"] - mass0) / abs(mass0) if mass0 else row["mass"] - mass0
@@ -481,9 +484,12 @@ def run(
                     row["max_trB"] = _max_trace_B(problem)
                 now = time.perf_counter()
                 row["wall_s"], t_row = now - t_row, now
-                if info.cuts and root:
-                    # every cut is logged (and is in the dt/cuts columns of timeseries.csv)
-                    msg = f"step {info.step}: dt cut {info.cuts} time(s) to {info.dt:.4g} at t = {info.t - info.dt:.6g}"
+                if (info.cuts or info.exact_retry) and root:
+                    # every cut and retry is logged (and is in the dt/cuts/exact_retry columns of timeseries.csv)
+                    t_start = info.t - info.dt
+                    msg = f"step {info.step}: " + ("frozen operators failed, exact sweeps; " if info.exact_retry else "")
+                    msg += f"dt cut {info.cuts} time(s) to {info.dt:.4g}" if info.cuts else f"dt = {info.dt:.4g} kept"
+                    msg += f" at t = {t_start:.6g} ({info.sweeps_total} sweeps in all)"
                     with open(out / "cuts.log", "a") as fh:
                         fh.write(msg + "\n")
                     if bar is not None:

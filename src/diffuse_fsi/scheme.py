@@ -227,6 +227,8 @@ class StepInfo:
     cuts: int = 0
     next_dt: float = 0.0  # the step controller's state: Δt for the next step,
     easy_steps: int = 0  # and the count of easy steps since the last change
+    sweeps_total: int = 0  # sweeps of every attempt of the step (failed ones and retries too)
+    exact_retry: bool = False  # frozen operators failed at this Δt and exact sweeps were used
 
 
 def time_steps(
@@ -271,10 +273,12 @@ def time_steps(
         step_dt = min(current, t_end - t) if dt_limit is None else min(current, dt_limit(), t_end - t)
         cuts = 0
         exact_retry = False
+        sweeps_total = 0
         try:
             while True:
                 problem.prepare_step(t, step_dt)
                 result = fixed_point(problem, control)
+                sweeps_total += result.iterations
                 if result.accepted:
                     break
                 if fallback is not None and not exact_retry:
@@ -302,6 +306,7 @@ def time_steps(
             else:
                 easy = 0
         next_dt = current if control.grow_after > 0 else dt
-        yield StepInfo(n, t, step_dt, result.iterations, result.status, result.last, cuts, next_dt, easy)
+        yield StepInfo(n, t, step_dt, result.iterations, result.status, result.last, cuts, next_dt, easy,
+                       sweeps_total, exact_retry)  # fmt: skip
         if should_stop is not None and should_stop():
             return

@@ -284,8 +284,12 @@ def converges_if_small(dt_crit: float) -> Callable[[float], dict[str, float]]:
 
 def test_step_cutting_halves_until_convergence_and_reaches_t_end():
     control = SubIterationControl(max_iter=12, cut_steps=True, max_cuts=6)
-    fake = FakeProblem(converges_if_small(0.03), offset=1e-2)
+    fake = FakeProblem(converges_if_small(0.03), offset=1e-2, log_calls=True)
     infos = list(time_steps(fake, dt=0.1, t_end=0.2, control=control))
+    # sweeps_total counts the sweeps of the failed attempts too: all the loop did
+    assert sum(i.sweeps_total for i in infos) == fake.calls.count("increments")
+    assert [i.sweeps_total > i.subiterations for i in infos] == [bool(i.cuts) for i in infos]
+    assert not any(i.exact_retry for i in infos)
     # every step starts again from min(dt, t_end − t) and is halved until it is
     # <= 0.03: 0.1 -> 0.05 -> 0.025 five times (t = 0 .. 0.125), then
     # 0.075 -> 0.0375 -> 0.01875, 0.05625 -> 0.028125, and the rest, 0.028125, as is
@@ -517,6 +521,8 @@ def test_failed_frozen_step_is_retried_exactly_before_a_cut():
     assert [i.cuts for i in infos] == [0, 0]
     assert [dt for _, dt in fake.prepared] == [0.5, 0.5, 0.5, 0.5]  # each step: frozen, then exact
     assert fake.switches == [False, True, False, True]
+    assert [i.exact_retry for i in infos] == [True, True]
+    assert all(i.sweeps_total > i.subiterations for i in infos)  # the failed frozen sweeps count
     # without frozen operators there is no retry: the failure cuts the step
     plain = FrozenFake()
     with pytest.raises(SubIterationError):
