@@ -4,10 +4,13 @@ checkpoints. The time loop is the scheme's generator; everything here consumes i
 Output directory layout::
 
     case.toml            the resolved case (defaults < file < --set), reloadable
-    timeseries.csv       one row per step (t, sub-iterations, mass, centroid, gap, energies, ...,
-                         wall_s: the wall time since the previous row)
+    timeseries.csv       one row per step: step, t, dt, subiterations (of the accepted attempt),
+                         status, cuts, sweeps_total (of every attempt), exact_retry (frozen
+                         operators failed), the diagnostics (diffuse_fsi.diagnostics: mass,
+                         centroid, gap, energies, ...), cells, max_speed, max_trB, and
+                         wall_s (the wall time since the previous row)
     remesh.csv           one row per remesh (cells, cost), appended as it happens
-    cuts.log             one line per step whose Δt was cut
+    cuts.log             one line per step whose Δt was cut or that needed exact sweeps
     timings.json         wall time per phase (setup, assembly, solves, remesh, output) and per
                          run segment, summed over restarts; rewritten at every checkpoint
     fields/*.bp          VTX (ParaView) time series of v, p, (φ, m), B on the output cadence
