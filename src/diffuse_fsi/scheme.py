@@ -69,28 +69,52 @@ class AcceleratedProblem(CoupledProblem, Protocol):
 
 
 class Anderson:
-    """Type-II Anderson mixing of depth ``depth`` on global vectors (local parts)."""
+    """Type-II Anderson mixing of depth ``depth`` on global vectors (local parts),
+    restarted when the residual jumps.
 
-    def __init__(self, depth: int, inner: Callable[[Any, Any], float]) -> None:
+    Safeguard: a sweep whose residual f = g − x is more than ``RESTART_GROWTH`` = 4
+    times the previous sweep's (in ``inner``) clears the history and takes the plain
+    sweep, g. Measured without it on the paper-ε Case 2 (t = 0.0147, frozen
+    operators): v and φ converged to 1e-7 and 1e-15, then B's increment jumped from
+    1e-5 to 1.5e-3 and locked into a two-cycle, 1.4e-3 / 1.5e-4, for 26 sweeps; the
+    same step converges in 4 sweeps with Aitken and in 9 with no acceleration. A
+    smaller threshold is wrong where the plain sweep diverges: on the paper-ε Case 1
+    contact step the mixed residual grows by up to 1.8× between sweeps on its way to
+    convergence (26 sweeps), and restarting at every growth leaves the divergent
+    plain sweep to blow up. ``restart = False`` turns the safeguard off.
+    """
+
+    RESTART_GROWTH = 4.0
+
+    def __init__(self, depth: int, inner: Callable[[Any, Any], float], *, restart: bool = True) -> None:
         self.depth = depth
         self.inner = inner
+        self.restart = restart
+        self.restarts = 0
         self.dF: list[Any] = []
         self.dG: list[Any] = []
         self.f_prev: Any = None
         self.g_prev: Any = None
+        self._f_prev_sq = 0.0
 
     def update(self, x: Any, g: Any) -> Any:
         """The next iterate from the sweep's input x and output g."""
         import numpy as np
 
         f = g - x
+        f_sq = self.inner(f, f)
+        if self.restart and self.f_prev is not None and f_sq > self.RESTART_GROWTH**2 * self._f_prev_sq:
+            self.dF.clear()
+            self.dG.clear()
+            self.f_prev = None
+            self.restarts += 1
         if self.f_prev is not None:
             self.dF.append(f - self.f_prev)
             self.dG.append(g - self.g_prev)
             if len(self.dF) > self.depth:
                 self.dF.pop(0)
                 self.dG.pop(0)
-        self.f_prev, self.g_prev = f, g
+        self.f_prev, self.g_prev, self._f_prev_sq = f, g, f_sq
         m = len(self.dF)
         if m == 0:
             return g

@@ -592,3 +592,32 @@ def test_anderson_depth_below_and_above_the_dimension(depth, most):
     status, n, x = _sweeps("anderson", anderson_depth=depth)
     assert status == CONVERGED and n <= most
     assert x == pytest.approx(1.1, abs=1e-9)
+
+
+def test_anderson_restarts_when_the_residual_grows():
+    """The safeguard: a sweep whose residual jumps (more than 4×) clears the history
+    and returns the plain sweep g; one whose residual shrinks, or grows less, is
+    mixed (not g). Without it, the same sequence is mixed throughout."""
+    import numpy as np
+
+    from diffuse_fsi.scheme import Anderson
+
+    def inner(a, b):
+        return float(a @ b)
+
+    x = [np.array([1.0, 0.0]), np.array([0.5, 0.2]), np.array([0.4, 0.1]), np.array([0.1, 0.3])]
+    g = [np.array([0.5, 0.2]), np.array([0.3, 0.15]), np.array([0.3, 0.2]), np.array([0.0, 0.9])]
+    # residuals |g - x|: 0.54, 0.21, 0.14, 0.61 (a 4.3-fold jump at the last sweep)
+    guarded, plain = Anderson(3, inner), Anderson(3, inner, restart=False)
+    out = [(guarded.update(xi, gi), plain.update(xi, gi)) for xi, gi in zip(x, g)]
+    assert np.array_equal(out[0][0], g[0]) and np.array_equal(out[0][1], g[0])  # no history yet
+    for k in (1, 2):  # shrinking residuals: mixed, alike
+        assert not np.allclose(out[k][0], g[k]) and np.allclose(out[k][0], out[k][1])
+    assert np.array_equal(out[3][0], g[3]) and not np.allclose(out[3][1], g[3])  # the jump: restart
+    assert guarded.restarts == 1 and plain.restarts == 0
+    assert guarded.dF == [] and len(plain.dF) == 3
+    # a growth below the threshold is mixed
+    mild = Anderson(3, inner)
+    for xi, gi in zip(x[:2] + [np.array([0.4, 0.1])], g[:2] + [np.array([0.4, 0.5])]):  # 0.54, 0.21, 0.40
+        last = mild.update(xi, gi)
+    assert mild.restarts == 0 and not np.allclose(last, np.array([0.4, 0.5]))
