@@ -493,6 +493,7 @@ def run(
                     msg = f"step {info.step}: " + ("frozen operators failed, exact sweeps; " if info.exact_retry else "")
                     msg += f"dt cut {info.cuts} time(s) to {info.dt:.4g}" if info.cuts else f"dt = {info.dt:.4g} kept"
                     msg += f" at t = {t_start:.6g} ({info.sweeps_total} sweeps in all)"
+                    msg += "".join(f"\n    failed: {f}" for f in info.failures)
                     with open(out / "cuts.log", "a") as fh:
                         fh.write(msg + "\n")
                     if bar is not None:

@@ -253,6 +253,7 @@ class StepInfo:
     easy_steps: int = 0  # and the count of easy steps since the last change
     sweeps_total: int = 0  # sweeps of every attempt of the step (failed ones and retries too)
     exact_retry: bool = False  # frozen operators failed at this Δt and exact sweeps were used
+    failures: tuple[str, ...] = ()  # each failed attempt: Δt, operators, outcome, sweeps, last increments
 
 
 def time_steps(
@@ -298,6 +299,7 @@ def time_steps(
         cuts = 0
         exact_retry = False
         sweeps_total = 0
+        failures: list[str] = []
         try:
             while True:
                 problem.prepare_step(t, step_dt)
@@ -305,6 +307,9 @@ def time_steps(
                 sweeps_total += result.iterations
                 if result.accepted:
                     break
+                kind = "exact" if (fallback is None or exact_retry) else "frozen"
+                incs = " ".join(f"{k}={v:.2e}" for k, v in result.last.items())
+                failures.append(f"dt={step_dt:.4g} {kind}: {result.status} after {result.iterations} sweeps ({incs})")
                 if fallback is not None and not exact_retry:
                     # frozen operators failed: retry this Δt with exact sweeps before cutting
                     exact_retry = True
@@ -331,6 +336,6 @@ def time_steps(
                 easy = 0
         next_dt = current if control.grow_after > 0 else dt
         yield StepInfo(n, t, step_dt, result.iterations, result.status, result.last, cuts, next_dt, easy,
-                       sweeps_total, exact_retry)  # fmt: skip
+                       sweeps_total, exact_retry, tuple(failures))  # fmt: skip
         if should_stop is not None and should_stop():
             return

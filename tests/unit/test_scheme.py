@@ -290,6 +290,8 @@ def test_step_cutting_halves_until_convergence_and_reaches_t_end():
     assert sum(i.sweeps_total for i in infos) == fake.calls.count("increments")
     assert [i.sweeps_total > i.subiterations for i in infos] == [bool(i.cuts) for i in infos]
     assert not any(i.exact_retry for i in infos)
+    assert [len(i.failures) for i in infos] == [i.cuts for i in infos]
+    assert infos[0].failures[0].startswith("dt=0.1 exact: ")
     # every step starts again from min(dt, t_end − t) and is halved until it is
     # <= 0.03: 0.1 -> 0.05 -> 0.025 five times (t = 0 .. 0.125), then
     # 0.075 -> 0.0375 -> 0.01875, 0.05625 -> 0.028125, and the rest, 0.028125, as is
@@ -522,6 +524,7 @@ def test_failed_frozen_step_is_retried_exactly_before_a_cut():
     assert [dt for _, dt in fake.prepared] == [0.5, 0.5, 0.5, 0.5]  # each step: frozen, then exact
     assert fake.switches == [False, True, False, True]
     assert [i.exact_retry for i in infos] == [True, True]
+    assert [len(i.failures) for i in infos] == [1, 1] and infos[0].failures[0].startswith("dt=0.5 frozen: max_iter after 20 sweeps")
     assert all(i.sweeps_total > i.subiterations for i in infos)  # the failed frozen sweeps count
     # without frozen operators there is no retry: the failure cuts the step
     plain = FrozenFake()
