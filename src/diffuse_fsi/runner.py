@@ -527,8 +527,9 @@ def run(
             entry.update(step=step, t=t)
             if remesh_log is not None:
                 remesh_log.append(entry)
-            with timer("output", "fields"):
+            with timer("remesh", "build"):
                 diagnostics = Diagnostics(problem)
+            with timer("output", "fields"):
                 if writer is not None:
                     writer.close()
                     writer = field_writer(step)
@@ -677,11 +678,17 @@ def _truncate_csv(path: Path, step: int) -> None:
 
 
 def _truncate_cuts_log(path: Path, step: int) -> None:
-    """Drop the lines ``step N: ...`` of steps N > ``step``."""
+    """Drop the entries of steps N > ``step``: a line ``step N: ...`` and the indented
+    lines under it (its failed attempts)."""
     if not path.exists():
         return
-    lines = path.read_text().splitlines(keepends=True)
-    path.write_text("".join(ln for ln in lines if not (ln.startswith("step ") and int(ln[5:].split(":")[0]) > step)))
+    keep, current = [], 0
+    for line in path.read_text().splitlines(keepends=True):
+        if line.startswith("step "):
+            current = int(line[5:].split(":")[0])
+        if current <= step:
+            keep.append(line)
+    path.write_text("".join(keep))
 
 
 class _CsvLog:

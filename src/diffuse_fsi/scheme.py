@@ -76,12 +76,13 @@ class Anderson:
     times the previous sweep's (in ``inner``) clears the history and takes the plain
     sweep, g. Measured without it on the paper-ε Case 2 (t = 0.0147, frozen
     operators): v and φ converged to 1e-7 and 1e-15, then B's increment jumped from
-    1e-5 to 1.5e-3 and locked into a two-cycle, 1.4e-3 / 1.5e-4, for 26 sweeps; the
-    same step converges in 4 sweeps with Aitken and in 9 with no acceleration. A
+    1e-5 to 1.5e-3 and locked into a two-cycle, 1.4e-3 / 1.5e-4, for 26 sweeps; with
+    the restart the step converges in 6 sweeps (Aitken: 4, no acceleration: 9). A
     smaller threshold is wrong where the plain sweep diverges: on the paper-ε Case 1
     contact step the mixed residual grows by up to 1.8× between sweeps on its way to
-    convergence (26 sweeps), and restarting at every growth leaves the divergent
-    plain sweep to blow up. ``restart = False`` turns the safeguard off.
+    convergence (26 sweeps, with or without this safeguard), and restarting at every
+    growth leaves the divergent plain sweep to blow up. ``restart = False`` turns the
+    safeguard off.
     """
 
     RESTART_GROWTH = 4.0
@@ -307,7 +308,7 @@ def time_steps(
                 sweeps_total += result.iterations
                 if result.accepted:
                     break
-                kind = "exact" if (fallback is None or exact_retry) else "frozen"
+                kind = "frozen" if control.operators == "frozen" and not exact_retry else "exact"
                 incs = " ".join(f"{k}={v:.2e}" for k, v in result.last.items())
                 failures.append(f"dt={step_dt:.4g} {kind}: {result.status} after {result.iterations} sweeps ({incs})")
                 if fallback is not None and not exact_retry:

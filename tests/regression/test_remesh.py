@@ -113,7 +113,8 @@ def test_restart_across_a_remesh_equals_uninterrupted(tmp_path):
     remeshes = _rows(part / "remesh.csv")
     with open(part / "remesh.csv", "a", newline="") as fh:
         csv.DictWriter(fh, fieldnames=list(remeshes[0])).writerow({**remeshes[0], "step": "4"})
-    (part / "cuts.log").write_text("step 1: dt cut 1 time(s) to 1e-4 at t = 0\nstep 5: dt cut 1 time(s) to 1e-4 at t = 0.0008\n")
+    (part / "cuts.log").write_text("step 1: dt cut 1 time(s) to 1e-4 at t = 0\n    failed: dt=0.0002 exact: max_iter\n"
+                                   "step 5: dt cut 1 time(s) to 1e-4 at t = 0.0008\n    failed: dt=0.0002 exact: max_iter\n")
     run(case, part, restart=True, quiet=True)
     a, b = _rows(tmp_path / "full" / "timeseries.csv"), _rows(part / "timeseries.csv")
     assert [r["step"] for r in b] == [str(i) for i in range(1, 7)]
@@ -124,7 +125,7 @@ def test_restart_across_a_remesh_equals_uninterrupted(tmp_path):
     assert (part / "checkpoint" / "mesh_points.npy").exists()
     assert list(b[0])[-1] == "wall_s" and [r["wall_s"] == "" for r in b] == [True] * 3 + [False] * 3
     assert [r["step"] for r in _rows(part / "remesh.csv")] == [r["step"] for r in _rows(tmp_path / "full" / "remesh.csv")] == ["2", "4"]
-    assert (part / "cuts.log").read_text() == "step 1: dt cut 1 time(s) to 1e-4 at t = 0\n"
+    assert (part / "cuts.log").read_text() == "step 1: dt cut 1 time(s) to 1e-4 at t = 0\n    failed: dt=0.0002 exact: max_iter\n"
     timings = json.loads((part / "timings.json").read_text())
     assert [(s["from_step"], s["to_step"]) for s in timings["segments"]] == [(0, 3), (3, 6)]
     assert timings["segments"][0] == first["segments"][0]
