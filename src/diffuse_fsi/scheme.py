@@ -196,9 +196,11 @@ def _classify(history: list[float], control: SubIterationControl) -> str | None:
     return None
 
 
-def fixed_point(problem: CoupledProblem, control: SubIterationControl) -> FixedPointResult:
-    """Sub-iterate the sweep CH → B → NS until the stopping rule decides."""
-    problem.predict()
+def fixed_point(problem: CoupledProblem, control: SubIterationControl, *, warm: bool = False) -> FixedPointResult:
+    """Sub-iterate the sweep CH → B → NS until the stopping rule decides: from the
+    extrapolated initial guess, or (``warm``) from the problem's current iterate."""
+    if not warm:
+        problem.predict()
     history: list[dict[str, float]] = []
     worst: list[float] = []
     omegas: list[float] = []
@@ -301,10 +303,12 @@ def time_steps(
         exact_retry = False
         sweeps_total = 0
         failures: list[str] = []
+        warm = False
         try:
             while True:
                 problem.prepare_step(t, step_dt)
-                result = fixed_point(problem, control)
+                result = fixed_point(problem, control, warm=warm)
+                warm = False
                 sweeps_total += result.iterations
                 if result.accepted:
                     break
@@ -312,9 +316,14 @@ def time_steps(
                 incs = " ".join(f"{k}={v:.2e}" for k, v in result.last.items())
                 failures.append(f"dt={step_dt:.4g} {kind}: {result.status} after {result.iterations} sweeps ({incs})")
                 if fallback is not None and not exact_retry:
-                    # frozen operators failed: retry this Δt with exact sweeps before cutting
+                    # frozen operators failed: retry this Δt with exact sweeps before cutting,
+                    # from the frozen attempt's last iterate unless it diverged (the fixed
+                    # point is the same; measured on the paper-ε Case 1 second contact, the
+                    # frozen attempts stop at max_iter with increments of 1.0–1.5e-6
+                    # against tol = 1e-6, and exact sweeps from the prediction need 10 more)
                     exact_retry = True
                     fallback(False)
+                    warm = result.status == MAX_ITER
                     continue
                 if not control.cut_steps or cuts >= control.max_cuts:
                     raise SubIterationError(n + 1, t, step_dt, result)

@@ -502,11 +502,12 @@ def test_frozen_operators_refresh_on_slow_sweeps(rate, expected):
 
 
 class FrozenFake(RefreshingProblem):
-    """Frozen sweeps that fail (rate 1.5) and exact sweeps that converge (rate 0.1)."""
+    """Frozen sweeps that fail (rate 1.5, or ``frozen_rate``) and exact sweeps that
+    converge (rate 0.1)."""
 
-    def __init__(self) -> None:
+    def __init__(self, frozen_rate: float = 1.5, **kwargs) -> None:
         self.frozen = True
-        super().__init__(lambda dt: {"phi": 0.1 if not self.frozen else 1.5})
+        super().__init__(lambda dt: {"phi": 0.1 if not self.frozen else frozen_rate}, log_calls=True, **kwargs)
         self.switches: list[bool] = []
 
     def use_frozen_operators(self, flag: bool) -> None:
@@ -524,8 +525,16 @@ def test_failed_frozen_step_is_retried_exactly_before_a_cut():
     assert [dt for _, dt in fake.prepared] == [0.5, 0.5, 0.5, 0.5]  # each step: frozen, then exact
     assert fake.switches == [False, True, False, True]
     assert [i.exact_retry for i in infos] == [True, True]
+    # the frozen attempts ran out of sweeps (max_iter): the exact ones continue from
+    # their last iterate, without a new prediction
+    assert fake.calls.count("predict") == 2
     assert [len(i.failures) for i in infos] == [1, 1] and infos[0].failures[0].startswith("dt=0.5 frozen: max_iter after 20 sweeps")
     assert all(i.sweeps_total > i.subiterations for i in infos)  # the failed frozen sweeps count
+    # a frozen attempt that diverged is retried from the prediction
+    wild = FrozenFake(frozen_rate=50.0, relative=False)
+    infos = list(time_steps(wild, dt=0.5, t_end=1.0, control=control))
+    assert [i.failures[0].split(": ")[1].split()[0] for i in infos] == ["diverged", "diverged"]
+    assert [i.exact_retry for i in infos] == [True, True] and wild.calls.count("predict") == 4
     # without frozen operators there is no retry: the failure cuts the step
     plain = FrozenFake()
     with pytest.raises(SubIterationError):
