@@ -35,6 +35,7 @@ import numpy as np
 import ufl
 from petsc4py import PETSc
 
+from diffuse_fsi.scheme import SweepError
 from diffuse_fsi.timing import PhaseTimer
 
 DIRECT: dict[str, Any] = {
@@ -44,7 +45,7 @@ DIRECT: dict[str, Any] = {
 }
 
 
-class LinearSolveError(RuntimeError):
+class LinearSolveError(SweepError):
     """A KSP did not converge."""
 
 

@@ -81,8 +81,11 @@ class Anderson:
     smaller threshold is wrong where the plain sweep diverges: on the paper-ε Case 1
     contact step the mixed residual grows by up to 1.8× between sweeps on its way to
     convergence (26 sweeps, with or without this safeguard), and restarting at every
-    growth leaves the divergent plain sweep to blow up. ``restart = False`` turns the
-    safeguard off.
+    growth leaves the divergent plain sweep to blow up. The restart is taken at most
+    once per step, which is all the Case 2 two-cycle needs, so that a divergent plain
+    sweep cannot be restarted into repeatedly (a non-finite defect correction ended
+    the paper-ε Case 1 run at its second contact with repeated restarts allowed; that
+    they caused it is not established). ``restart = False`` turns the safeguard off.
     """
 
     RESTART_GROWTH = 4.0
@@ -104,7 +107,8 @@ class Anderson:
 
         f = g - x
         f_sq = self.inner(f, f)
-        if self.restart and self.f_prev is not None and f_sq > self.RESTART_GROWTH**2 * self._f_prev_sq:
+        jump = self.f_prev is not None and f_sq > self.RESTART_GROWTH**2 * self._f_prev_sq
+        if self.restart and not self.restarts and jump:
             self.dF.clear()
             self.dG.clear()
             self.f_prev = None
@@ -129,6 +133,12 @@ class Anderson:
         for c, dg in zip(gamma, self.dG):
             out -= c * dg
         return out
+
+
+class SweepError(RuntimeError):
+    """A sub-problem solve failed within a sweep (e.g. a Krylov solve diverged on a
+    non-finite residual). The loop counts the attempt as diverged, so that the step
+    controller retries it (exact sweeps, then a cut Δt) instead of ending the run."""
 
 
 #: outcomes of the sub-iteration loop
@@ -213,8 +223,12 @@ def fixed_point(problem: CoupledProblem, control: SubIterationControl, *, warm: 
     omega = control.omega0
     while True:
         problem.store_iterate()
-        for _name, solve in problem.substeps():
-            solve()
+        try:
+            for _name, solve in problem.substeps():
+                solve()
+        except SweepError:
+            history.append({"solve_failed": math.inf})
+            return FixedPointResult(DIVERGED, len(history), history, control.accept_stall, omegas)
         inc = problem.increments()
         history.append(inc)
         worst.append(max(inc.values()) if inc else 0.0)

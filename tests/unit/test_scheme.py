@@ -22,6 +22,7 @@ import pytest
 
 from diffuse_fsi.parameters import SubIterationControl
 from diffuse_fsi.scheme import (
+    SweepError,
     CONVERGED,
     DIVERGED,
     MAX_ITER,
@@ -633,3 +634,32 @@ def test_anderson_restarts_when_the_residual_grows():
     for xi, gi in zip(x[:2] + [np.array([0.4, 0.1])], g[:2] + [np.array([0.4, 0.5])]):  # 0.54, 0.21, 0.40
         last = mild.update(xi, gi)
     assert mild.restarts == 0 and not np.allclose(last, np.array([0.4, 0.5]))
+
+
+class BrokenSolveFake(FrozenFake):
+    """Frozen sweeps whose solve fails outright (a Krylov solve on a non-finite residual)."""
+
+    def _solver(self, name):
+        inner = super()._solver(name)
+
+        def solve():
+            if self.frozen and self.sweep >= 2:
+                raise SweepError("navier_stokes: KSP diverged in a defect correction (reason -9)")
+            inner()
+
+        return solve
+
+
+def test_a_failed_solve_is_a_diverged_attempt_not_the_end_of_the_run():
+    """A solve that raises SweepError (as LinearSolveError does) ends the attempt as
+    diverged: with frozen operators the step is retried with exact sweeps, otherwise
+    Δt is cut; the run goes on either way."""
+    from diffuse_fsi.linalg import LinearSolveError
+
+    assert issubclass(LinearSolveError, SweepError)
+    fake = BrokenSolveFake(frozen_rate=0.1)
+    control = SubIterationControl(tol=1e-8, max_iter=20, cut_steps=True, operators="frozen")
+    infos = list(time_steps(fake, dt=0.5, t_end=1.0, control=control))
+    assert [i.exact_retry for i in infos] == [True, True] and [i.cuts for i in infos] == [0, 0]
+    assert all("frozen: diverged after 3 sweeps (solve_failed=inf)" in i.failures[0] for i in infos)
+    assert fake.calls.count("predict") == 4  # a failed solve leaves no iterate to continue from
