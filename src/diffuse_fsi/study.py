@@ -126,10 +126,12 @@ def run_study(
     return table
 
 
-def _entry(case: Any, rdir: Path, status: str) -> dict[str, Any]:
-    """One row of the table: ε, the contact mesh size, status, and :func:`contact_metrics`."""
-    series = rdir / "timeseries.csv"
-    rows = _read(series) if series.exists() else []
+def _entry(case: Any, rdir: Path, status: str, rows: list[dict[str, str]] | None = None) -> dict[str, Any]:
+    """One row of the table: ε, the contact mesh size, status, and :func:`contact_metrics`
+    (of ``rows``, else of the run's ``timeseries.csv``)."""
+    if rows is None:
+        series = rdir / "timeseries.csv"
+        rows = _read(series) if series.exists() else []
     # contact: the gap below one local mesh size, the band's h (else the base mesh's)
     h = case.mesh.band_h if case.mesh.band_h > 0 else min(
         (u - lo) / n for lo, u, n in zip(case.domain.lower, case.domain.upper, case.domain.cells)
@@ -155,7 +157,7 @@ def tabulate_runs(dirs: Sequence[Path], out: Path) -> list[dict[str, Any]]:
         rows = _read(rdir / "timeseries.csv")
         t_end = float(rows[-1]["t"]) if rows else 0.0
         done = t_end >= case.time.end - 1e-9 * case.time.dt
-        table.append(_entry(case, rdir, "finished" if done else f"stopped at t = {t_end:.6g}"))
+        table.append(_entry(case, rdir, "finished" if done else f"stopped at t = {t_end:.6g}", rows))
     table.sort(key=lambda row: -row["eps"])
     write_outputs(Path(out), table)
     return table
