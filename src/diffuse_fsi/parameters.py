@@ -279,6 +279,11 @@ class SubIterationControl:
     #: uninterrupted run exactly when it starts where the latter re-factorised
     #: (checkpoints on remesh steps with ``refresh_every = mesh.remesh_every``)
     refresh_every: int = 1
+    #: with frozen operators: after this many consecutive steps on exact sweeps
+    #: (frozen sweeps failed and were retried), start the next ``exact_hold`` steps
+    #: with exact sweeps, then try frozen ones again (0: always try them first)
+    exact_after: int = 2
+    exact_hold: int = 10
 
     def __post_init__(self) -> None:
         _check_finite(self)
@@ -308,6 +313,10 @@ class SubIterationControl:
         if self.grow_after < 0 or self.grow_iterations < 1:
             raise ParameterError(
                 f"grow_after must be >= 0 and grow_iterations >= 1, got {self.grow_after!r}, {self.grow_iterations!r}"
+            )
+        if self.exact_after < 0 or self.exact_hold < 1:
+            raise ParameterError(
+                f"exact_after must be >= 0 and exact_hold >= 1, got {self.exact_after!r}, {self.exact_hold!r}"
             )
         if self.stall_window < 2:
             raise ParameterError(f"stall_window must be >= 2, got {self.stall_window!r}")

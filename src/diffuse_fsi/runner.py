@@ -6,7 +6,8 @@ Output directory layout::
     case.toml            the resolved case (defaults < file < --set), reloadable
     timeseries.csv       one row per step: step, t, dt, subiterations (of the accepted attempt),
                          status, cuts, sweeps_total (of every attempt), exact_retry (frozen
-                         operators failed), the diagnostics (diffuse_fsi.diagnostics: mass,
+                         operators failed), exact_held (exact sweeps from the start, frozen
+                         ones having failed in the steps before), the diagnostics (diffuse_fsi.diagnostics: mass,
                          centroid, gap, energies, ...), cells, max_speed, max_trB, and
                          wall_s (the wall time since the previous row)
     remesh.csv           one row per remesh (cells, cost), appended as it happens
@@ -185,7 +186,7 @@ class Checkpoint:
     def _portable(self, rank: int, size: int) -> Path:
         return self.dir / f"portable_rank{rank:04d}_of_{size:04d}.npz"
 
-    def save(self, problem: Any, step: int, t: float, controller: tuple[float | None, int] = (None, 0)) -> None:
+    def save(self, problem: Any, step: int, t: float, controller: tuple[float | None, int, int] = (None, 0, 0)) -> None:
         self.dir.mkdir(parents=True, exist_ok=True)
         arrays = {}
         portable = {}
@@ -200,7 +201,7 @@ class Checkpoint:
                 arrays[f"{group}_{key}"] = levels[key].x.array
                 portable[f"{group}_{key}"] = levels[key].x.array[:n_owned]
         meta = {"step": step, "t": t, "dt_prev": problem.dt_prev, "mass_target": problem.mass_target,
-                "next_dt": controller[0], "easy_steps": controller[1],
+                "next_dt": controller[0], "easy_steps": controller[1], "exact_streak": controller[2],
                 "key_origin": origin, "key_quantum": quantum}  # fmt: skip
         points = problem.mesh_points
         if points is not None and self.comm.rank == 0:
@@ -243,7 +244,7 @@ class Checkpoint:
                     out.append((steps.pop(), 0, f"portable:{size}"))
         return out
 
-    def load(self, problem: Any) -> tuple[int, float, tuple[float | None, int]]:
+    def load(self, problem: Any) -> tuple[int, float, tuple[float | None, int, int]]:
         choice = max(self._candidates(), default=None) if self.comm.rank == 0 else None
         choice = self.comm.bcast(choice, root=0)
         if choice is None:
@@ -255,7 +256,8 @@ class Checkpoint:
             meta = self._load_portable(problem, int(size))
         problem.dt_prev = meta["dt_prev"]
         problem.mass_target = meta["mass_target"]
-        return int(meta["step"]), float(meta["t"]), (meta.get("next_dt"), int(meta.get("easy_steps", 0)))
+        controller = (meta.get("next_dt"), int(meta.get("easy_steps", 0)), int(meta.get("exact_streak", 0)))
+        return int(meta["step"]), float(meta["t"]), controller
 
     def _mismatch(self, what: str) -> ValueError:
         return ValueError(
@@ -408,7 +410,7 @@ def run(
         problem.mesh_points = points
         diagnostics = Diagnostics(problem)
     step0, t0 = 0, 0.0
-    controller: tuple[float | None, int] = (None, 0)  # step controller state, kept across restarts and remeshes
+    controller: tuple[float | None, int, int] = (None, 0, 0)  # step controller state, kept across restarts and remeshes
     csv_path = out / "timeseries.csv"
     if restart:
         with timer("setup", "restart_load"):
@@ -471,14 +473,15 @@ def run(
             for info in time_steps(driver, dt=case.time.dt, t_end=t_end, t0=t, step0=step,
                                    control=case.subiterations, should_stop=stopper,
                                    dt_start=controller[0], easy_start=controller[1],
-                                   dt_limit=cfl_limit):  # fmt: skip
-                step, t, controller = info.step, info.t, (info.next_dt, info.easy_steps)
+                                   dt_limit=cfl_limit, exact_streak_start=controller[2]):  # fmt: skip
+                step, t, controller = info.step, info.t, (info.next_dt, info.easy_steps, info.exact_streak)
                 iters.append(info.subiterations)
                 row = {"step": info.step, "t": info.t, "dt": info.dt, "subiterations": info.subiterations,
                        "status": info.status, "cuts": info.cuts}  # fmt: skip
                 # the cost of failed attempts (cut steps, the exact retry of frozen operators)
                 row["sweeps_total"] = info.sweeps_total
                 row["exact_retry"] = int(info.exact_retry)
+                row["exact_held"] = int(info.exact_held)
                 with timer("output", "diagnostics"):
                     row.update(diagnostics(info.dt))
                     row["mass_drift_rel"] = (row["mass"] - mass0) / abs(mass0) if mass0 else row["mass"] - mass0

@@ -271,6 +271,8 @@ class StepInfo:
     sweeps_total: int = 0  # sweeps of every attempt of the step (failed ones and retries too)
     exact_retry: bool = False  # frozen operators failed at this Δt and exact sweeps were used
     failures: tuple[str, ...] = ()  # each failed attempt: Δt, operators, outcome, sweeps, last increments
+    exact_held: bool = False  # exact sweeps from the start: frozen ones failed in the steps before
+    exact_streak: int = 0  # consecutive steps on exact sweeps (retried or held), the held-exact state
 
 
 def time_steps(
@@ -285,19 +287,25 @@ def time_steps(
     dt_start: float | None = None,
     easy_start: int = 0,
     dt_limit: Callable[[], float] | None = None,
+    exact_streak_start: int = 0,
 ) -> Iterator[StepInfo]:
     """Advance from ``t0`` to ``t_end`` with steps ``dt``; yield after each step.
 
     A step whose sub-iterations do not converge raises :class:`SubIterationError`,
     or, with ``control.cut_steps``, is retried with Δt/2 (up to ``max_cuts``
     times). With frozen operators the failed step is first retried once at the same
-    Δt with exact sweeps (if the problem offers ``use_frozen_operators``). The step controller then (``control.grow_after = 0``) returns to
+    Δt with exact sweeps (if the problem offers ``use_frozen_operators``). After
+    ``control.exact_after`` consecutive steps on exact sweeps, the next
+    ``control.exact_hold`` steps skip the frozen attempt that would fail anyway, and
+    the step after them tries frozen operators again (a step that converges with
+    them ends the streak). The step controller then (``control.grow_after = 0``) returns to
     ``dt`` at the next step, or (``grow_after = K > 0``) keeps the cut step and
     doubles it after K consecutive steps converging in at most
     ``control.grow_iterations`` sweeps, never beyond ``dt``. The last step is
     shortened to land on ``t_end``. ``should_stop`` is polled after each step.
     ``dt_start`` (default ``dt``) and ``easy_start`` are the controller's state to
-    begin with (a restart continues with ``next_dt`` and ``easy_steps`` of the last step).
+    begin with (a restart continues with ``next_dt`` and ``easy_steps`` of the last step),
+    as is ``exact_streak_start`` (its ``exact_streak``).
     ``dt_limit`` (a Courant condition, say) is polled before each step and caps it
     without changing the controller's state.
     """
@@ -311,6 +319,7 @@ def time_steps(
     # with frozen operators, a failed attempt is retried once with exact sweeps
     # (problem.use_frozen_operators(False)) before Δt is cut
     fallback = getattr(problem, "use_frozen_operators", None) if control.operators == "frozen" else None
+    streak = exact_streak_start
     while t < t_end - tiny:
         step_dt = min(current, t_end - t) if dt_limit is None else min(current, dt_limit(), t_end - t)
         cuts = 0
@@ -318,7 +327,13 @@ def time_steps(
         sweeps_total = 0
         failures: list[str] = []
         warm = False
+        # held: frozen sweeps failed in the last exact_after steps; every
+        # (exact_hold + 1)-th step of the streak tries them again
+        held = (fallback is not None and control.exact_after > 0 and streak >= control.exact_after
+                and (streak - control.exact_after + 1) % (control.exact_hold + 1) != 0)  # fmt: skip
         try:
+            if held:
+                fallback(False)  # type: ignore[misc]
             while True:
                 problem.prepare_step(t, step_dt)
                 result = fixed_point(problem, control, warm=warm)
@@ -326,10 +341,10 @@ def time_steps(
                 sweeps_total += result.iterations
                 if result.accepted:
                     break
-                kind = "frozen" if control.operators == "frozen" and not exact_retry else "exact"
+                kind = "frozen" if control.operators == "frozen" and not (exact_retry or held) else "exact"
                 incs = " ".join(f"{k}={v:.2e}" for k, v in result.last.items())
                 failures.append(f"dt={step_dt:.4g} {kind}: {result.status} after {result.iterations} sweeps ({incs})")
-                if fallback is not None and not exact_retry:
+                if fallback is not None and not (exact_retry or held):
                     # frozen operators failed: retry this Δt with exact sweeps before cutting,
                     # from the frozen attempt's last iterate unless it diverged (the fixed
                     # point is the same; measured on the paper-ε Case 1 second contact, the
@@ -344,11 +359,12 @@ def time_steps(
                 cuts += 1
                 step_dt *= 0.5
         finally:
-            if exact_retry:
+            if exact_retry or held:
                 fallback(True)  # type: ignore[misc]
         problem.finish_step()
         t += step_dt
         n += 1
+        streak = streak + 1 if (exact_retry or held) else 0
         if control.grow_after > 0:
             if cuts:
                 current, easy = step_dt, 0
@@ -360,6 +376,6 @@ def time_steps(
                 easy = 0
         next_dt = current if control.grow_after > 0 else dt
         yield StepInfo(n, t, step_dt, result.iterations, result.status, result.last, cuts, next_dt, easy,
-                       sweeps_total, exact_retry, tuple(failures))  # fmt: skip
+                       sweeps_total, exact_retry, tuple(failures), held, streak)  # fmt: skip
         if should_stop is not None and should_stop():
             return

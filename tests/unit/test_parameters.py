@@ -241,6 +241,8 @@ def test_stabilisation_rejects_unknown_tau_and_defaults_off():
         ({"refresh_ratio": 1.0}, "refresh_ratio"),
         ({"refresh_ratio": -0.1}, "refresh_ratio"),
         ({"refresh_every": 0}, "refresh_every"),
+        ({"exact_after": -1}, "exact_after"),
+        ({"exact_hold": 0}, "exact_hold"),
     ],
 )
 def test_subiteration_acceleration_rejections(kwargs, match):

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 import re
+from dataclasses import replace
 from typing import Callable
 
 import pytest
@@ -508,7 +509,9 @@ class FrozenFake(RefreshingProblem):
 
     def __init__(self, frozen_rate: float = 1.5, **kwargs) -> None:
         self.frozen = True
-        super().__init__(lambda dt: {"phi": 0.1 if not self.frozen else frozen_rate}, log_calls=True, **kwargs)
+        self.frozen_rate_now = frozen_rate
+        super().__init__(lambda dt: {"phi": 0.1 if not self.frozen else self.frozen_rate_now}, log_calls=True,
+                         **kwargs)  # fmt: skip
         self.switches: list[bool] = []
 
     def use_frozen_operators(self, flag: bool) -> None:
@@ -540,6 +543,50 @@ def test_failed_frozen_step_is_retried_exactly_before_a_cut():
     plain = FrozenFake()
     with pytest.raises(SubIterationError):
         list(time_steps(plain, dt=0.5, t_end=1.0, control=SubIterationControl(tol=1e-8, max_iter=20)))
+
+
+def test_exact_sweeps_are_held_after_repeated_frozen_failures():
+    """After exact_after (2) steps whose frozen sweeps failed, the next exact_hold (3)
+    steps start with exact sweeps (no failed frozen attempt), then one step tries
+    frozen operators again; when they converge again the streak ends."""
+    fake = FrozenFake()
+    control = SubIterationControl(tol=1e-8, max_iter=20, cut_steps=True, operators="frozen",
+                                  exact_after=2, exact_hold=3)  # fmt: skip
+    infos = []
+    for info in time_steps(fake, dt=0.1, t_end=1.0, control=control):
+        infos.append(info)
+        if info.step == 7:
+            fake.frozen_rate_now = 0.1  # the frozen sweeps work again from step 8
+    assert [i.exact_retry for i in infos] == [True, True, False, False, False, True, False, False, False, False]
+    assert [i.exact_held for i in infos] == [False, False, True, True, True, False, True, True, True, False]
+    assert [i.exact_streak for i in infos] == [1, 2, 3, 4, 5, 6, 7, 8, 9, 0]
+    # a held step makes one attempt only, the sweeps of the converging exact one
+    assert all(i.sweeps_total == i.subiterations and not i.failures for i in infos if i.exact_held)
+    assert all(i.sweeps_total > i.subiterations for i in infos if i.exact_retry)
+    # frozen operators are restored after every exact step (held or retried)
+    assert fake.frozen
+    # exact_after = 0: every step tries frozen first
+    never = FrozenFake()
+    infos = list(time_steps(never, dt=0.25, t_end=1.0, control=replace(control, exact_after=0)))
+    assert all(i.exact_retry and not i.exact_held for i in infos)
+
+
+def test_exact_hold_state_carries_over_a_restart():
+    """Continuing with exact_streak_start = exact_streak of the last step gives the
+    uninterrupted sequence of held and retried steps."""
+    control = SubIterationControl(tol=1e-8, max_iter=20, cut_steps=True, operators="frozen",
+                                  exact_after=2, exact_hold=3)  # fmt: skip
+    full = [(i.exact_retry, i.exact_held) for i in time_steps(FrozenFake(), dt=0.1, t_end=1.0, control=control)]
+    first = []
+    for info in time_steps(FrozenFake(), dt=0.1, t_end=1.0, control=control):
+        first.append((info.exact_retry, info.exact_held))
+        if info.step == 4:
+            break
+    rest = [(i.exact_retry, i.exact_held)
+            for i in time_steps(FrozenFake(), dt=0.1, t_end=1.0, t0=info.t, step0=info.step, control=control,
+                                exact_streak_start=info.exact_streak)]  # fmt: skip
+    assert first + rest == full
+    assert full.count((False, True)) == 6  # steps 3-5 and 7-9 held, 1, 2, 6, 10 retried
 
 
 # --- Anderson acceleration -------------------------------------------------------
