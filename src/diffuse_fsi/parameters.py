@@ -284,6 +284,9 @@ class SubIterationControl:
     #: with exact sweeps, then try frozen ones again (0: always try them first)
     exact_after: int = 2
     exact_hold: int = 10
+    #: the sub-problems that exact sweeps (the retry of a failed frozen step, the held
+    #: steps) re-factorise at every sweep; the others keep the step's frozen factors
+    exact_subproblems: tuple[str, ...] = ("cahn_hilliard", "elastic_tensor", "navier_stokes")
 
     def __post_init__(self) -> None:
         _check_finite(self)
@@ -317,6 +320,12 @@ class SubIterationControl:
         if self.exact_after < 0 or self.exact_hold < 1:
             raise ParameterError(
                 f"exact_after must be >= 0 and exact_hold >= 1, got {self.exact_after!r}, {self.exact_hold!r}"
+            )
+        unknown = set(self.exact_subproblems) - {"cahn_hilliard", "elastic_tensor", "navier_stokes"}
+        if unknown or not self.exact_subproblems:
+            raise ParameterError(
+                "exact_subproblems must be a non-empty list of 'cahn_hilliard', 'elastic_tensor', "
+                f"'navier_stokes', got {list(self.exact_subproblems)!r}"
             )
         if self.stall_window < 2:
             raise ParameterError(f"stall_window must be >= 2, got {self.stall_window!r}")

@@ -577,10 +577,13 @@ class FSIProblem:
         for solver in (*self.solvers(), self.proj_solver):
             solver.destroy()
 
-    def use_frozen_operators(self, flag: bool) -> None:
+    def use_frozen_operators(self, flag: bool, subproblems: Sequence[str] | None = None) -> None:
         """Switch the sub-problem solvers between frozen operators and exact sweeps
-        (the scheme retries a failed frozen step with exact sweeps)."""
+        (the scheme retries a failed frozen step with exact sweeps): all of them, or
+        those named in ``subproblems`` (the others keep their factors)."""
         for solver in self.solvers():
+            if subproblems is not None and solver.name not in subproblems:
+                continue
             solver.frozen = flag and solver.R is not None  # R: built for frozen operators
             solver.refresh()
 

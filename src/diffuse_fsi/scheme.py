@@ -317,7 +317,7 @@ def time_steps(
     current = dt if dt_start is None else min(dt_start, dt)
     easy = easy_start
     # with frozen operators, a failed attempt is retried once with exact sweeps
-    # (problem.use_frozen_operators(False)) before Δt is cut
+    # (problem.use_frozen_operators(False, control.exact_subproblems)) before Δt is cut
     fallback = getattr(problem, "use_frozen_operators", None) if control.operators == "frozen" else None
     streak = exact_streak_start
     while t < t_end - tiny:
@@ -333,7 +333,7 @@ def time_steps(
                 and (streak - control.exact_after + 1) % (control.exact_hold + 1) != 0)  # fmt: skip
         try:
             if held:
-                fallback(False)  # type: ignore[misc]
+                fallback(False, control.exact_subproblems)  # type: ignore[misc]
             while True:
                 problem.prepare_step(t, step_dt)
                 result = fixed_point(problem, control, warm=warm)
@@ -351,7 +351,7 @@ def time_steps(
                     # frozen attempts stop at max_iter with increments of 1.0–1.5e-6
                     # against tol = 1e-6, and exact sweeps from the prediction need 10 more)
                     exact_retry = True
-                    fallback(False)
+                    fallback(False, control.exact_subproblems)
                     warm = result.status == MAX_ITER
                     continue
                 if not control.cut_steps or cuts >= control.max_cuts:
@@ -360,7 +360,7 @@ def time_steps(
                 step_dt *= 0.5
         finally:
             if exact_retry or held:
-                fallback(True)  # type: ignore[misc]
+                fallback(True, control.exact_subproblems)  # type: ignore[misc]
         problem.finish_step()
         t += step_dt
         n += 1

@@ -243,6 +243,8 @@ def test_stabilisation_rejects_unknown_tau_and_defaults_off():
         ({"refresh_every": 0}, "refresh_every"),
         ({"exact_after": -1}, "exact_after"),
         ({"exact_hold": 0}, "exact_hold"),
+        ({"exact_subproblems": ("navier_stokes", "stokes")}, "exact_subproblems"),
+        ({"exact_subproblems": ()}, "exact_subproblems"),
     ],
 )
 def test_subiteration_acceleration_rejections(kwargs, match):

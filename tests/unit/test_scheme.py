@@ -514,9 +514,10 @@ class FrozenFake(RefreshingProblem):
                          **kwargs)  # fmt: skip
         self.switches: list[bool] = []
 
-    def use_frozen_operators(self, flag: bool) -> None:
+    def use_frozen_operators(self, flag: bool, subproblems=None) -> None:
         self.frozen = flag
         self.switches.append(flag)
+        self.subproblems = subproblems
 
 
 def test_failed_frozen_step_is_retried_exactly_before_a_cut():
@@ -563,8 +564,9 @@ def test_exact_sweeps_are_held_after_repeated_frozen_failures():
     # a held step makes one attempt only, the sweeps of the converging exact one
     assert all(i.sweeps_total == i.subiterations and not i.failures for i in infos if i.exact_held)
     assert all(i.sweeps_total > i.subiterations for i in infos if i.exact_retry)
-    # frozen operators are restored after every exact step (held or retried)
-    assert fake.frozen
+    # frozen operators are restored after every exact step (held or retried); the
+    # sub-problems to make exact are the control's
+    assert fake.frozen and fake.subproblems == ("cahn_hilliard", "elastic_tensor", "navier_stokes")
     # exact_after = 0: every step tries frozen first
     never = FrozenFake()
     infos = list(time_steps(never, dt=0.25, t_end=1.0, control=replace(control, exact_after=0)))

@@ -171,3 +171,32 @@ def test_frozen_factors_reused_across_steps(serial_results):
         r = run_level(case, lv, MPI.COMM_SELF)
         for key in KEYS:
             assert getattr(r, key) == pytest.approx(getattr(plain, key), rel=1e-7), (lv, key)
+
+
+def test_exact_sweeps_of_some_subproblems_keep_the_others_frozen():
+    """``use_frozen_operators(False, ["navier_stokes"])`` (the scheme's exact retry with
+    ``exact_subproblems``): Navier–Stokes is assembled and factorised at every sweep,
+    Cahn–Hilliard and B keep the factors of the step's first sweep; the step converges
+    to the same fixed point as with every operator exact."""
+    from diffuse_fsi.mms import build_problem
+    from diffuse_fsi.scheme import fixed_point
+
+    base = MMS_CASES["mms-case1"]
+    control = replace(base.control, operators="frozen", refresh_ratio=0.0)
+    results = {}
+    for exact in (["navier_stokes"], None):
+        problem, dt = build_problem(replace(base, control=control), 0, MPI.COMM_SELF)
+        problem.prepare_step(0.0, dt)
+        problem.use_frozen_operators(False, exact)
+        result = fixed_point(problem, control)
+        assert result.status == "converged"
+        counts = {s.name: s.counts["exact"] for s in problem.solvers()}
+        if exact is None:
+            assert set(counts.values()) == {result.iterations}, counts
+        else:
+            assert counts == {"cahn_hilliard": 1, "elastic_tensor": 1, "navier_stokes": result.iterations}, counts
+        problem.use_frozen_operators(True, exact)
+        assert all(s.frozen for s in problem.solvers())
+        results[repr(exact)] = problem.ns["new"].x.array.copy()
+    a, b = results.values()
+    assert abs(a - b).max() <= 1e-6 * abs(b).max()
