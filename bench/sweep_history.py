@@ -5,9 +5,13 @@ the sub-iteration control (the contact-step study of the README).
         acceleration=anderson,refresh_ratio=0.0 acceleration=none,operators=current
     .venv/bin/python bench/sweep_history.py RUN_DIR base --dt-scale 0.5
     .venv/bin/python bench/sweep_history.py RUN_DIR base --set stabilisation.elastic_jacobian=1.0
+    .venv/bin/python bench/sweep_history.py RUN_DIR held=true \
+        held=true,exact_subproblems=elastic_tensor+navier_stokes held=true,exact_subproblems=navier_stokes
 
 Each variant (``base``: the run's own control; else ``key=value,...`` of
-``[subiterations]``) starts from the same checkpointed state and the run's next
+``[subiterations]``, lists joined by ``+``; ``held=true``: the step starts with exact
+sweeps of ``exact_subproblems``, the others frozen, as a held step of the run does)
+starts from the same checkpointed state and the run's next
 Δt (its step controller state, capped by its Courant condition), and prints the
 relative increments of v, φ, B per sweep, the Aitken factors, the outcome and the
 wall time. Run it on the rank count that wrote the checkpoint. Nothing is written
@@ -31,14 +35,24 @@ from diffuse_fsi.scheme import fixed_point
 
 
 def parse_variant(text: str, control):
+    """(control, held) of a variant."""
     if text == "base":
-        return control
+        return control, False
     changes = {}
+    held = False
     for item in text.split(","):
         key, value = item.split("=", 1)
+        if key == "held":
+            held = value.lower() == "true"
+            continue
         current = getattr(control, key)  # AttributeError names an unknown key
-        changes[key] = (value.lower() == "true") if isinstance(current, bool) else type(current)(value)
-    return dataclasses.replace(control, **changes)
+        if isinstance(current, bool):
+            changes[key] = value.lower() == "true"
+        elif isinstance(current, tuple):
+            changes[key] = tuple(value.split("+"))
+        else:
+            changes[key] = type(current)(value)
+    return dataclasses.replace(control, **changes), held
 
 
 def main() -> None:
@@ -59,8 +73,8 @@ def main() -> None:
     else:
         problem = build_problem(case, comm)
     problem.mesh_points = points
-    step, t0, (next_dt, _) = ckpt.load(problem)
-    dt = next_dt or case.time.dt
+    step, t0, controller = ckpt.load(problem)
+    dt = controller[0] or case.time.dt
     if case.time.cfl > 0:
         dt = min(dt, problem.convective_dt(case.time.cfl, case.time.cfl_where))
     dt *= args.dt_scale
@@ -68,12 +82,14 @@ def main() -> None:
     if root:
         print(f"{args.run_dir}: step {step}, t = {t0:.6g}, dt = {dt:.4g}", flush=True)
     for text in args.variants:
-        control = parse_variant(text, case.subiterations)
+        control, held = parse_variant(text, case.subiterations)
         problem.use_frozen_operators(control.operators == "frozen")
         problem.refresh_operators()
         ckpt.load(problem)
         wall = time.perf_counter()
         problem.prepare_step(t0, dt)
+        if held:
+            problem.use_frozen_operators(False, control.exact_subproblems)
         result = fixed_point(problem, control)
         wall = time.perf_counter() - wall
         if root:
