@@ -7,9 +7,10 @@ Output directory layout::
     timeseries.csv       one row per step: step, t, dt, subiterations (of the accepted attempt),
                          status, cuts, sweeps_total (of every attempt), exact_retry (frozen
                          operators failed), exact_held (exact sweeps from the start, frozen
-                         ones having failed in the steps before), the diagnostics (diffuse_fsi.diagnostics: mass,
-                         centroid, gap, energies, ...), cells, max_speed, max_trB, and
-                         wall_s (the wall time since the previous row)
+                         ones having failed in the steps before), the diagnostics
+                         (diffuse_fsi.diagnostics: mass, centroid, gap, energies, ...),
+                         cells, max_speed, max_trB, and wall_s (the wall time since the
+                         previous row)
     remesh.csv           one row per remesh (cells, cost), appended as it happens
     cuts.log             one line per step whose Δt was cut or that needed exact sweeps
     timings.json         wall time per phase (setup, assembly, solves, remesh, output) and per
