@@ -223,6 +223,10 @@ class Stabilisation:
         )
 
 
+#: the sub-problems of a sweep, in order (the names of their solvers and PETSc options)
+SUBPROBLEMS: tuple[str, ...] = ("cahn_hilliard", "elastic_tensor", "navier_stokes")
+
+
 @dataclass(frozen=True)
 class SubIterationControl:
     """The stopping rule of the sub-iteration loop (SPEC §2, §6.6).
@@ -286,7 +290,7 @@ class SubIterationControl:
     exact_hold: int = 10
     #: the sub-problems that exact sweeps (the retry of a failed frozen step, the held
     #: steps) re-factorise at every sweep; the others keep the step's frozen factors
-    exact_subproblems: tuple[str, ...] = ("cahn_hilliard", "elastic_tensor", "navier_stokes")
+    exact_subproblems: tuple[str, ...] = SUBPROBLEMS
 
     def __post_init__(self) -> None:
         _check_finite(self)
@@ -321,11 +325,10 @@ class SubIterationControl:
             raise ParameterError(
                 f"exact_after must be >= 0 and exact_hold >= 1, got {self.exact_after!r}, {self.exact_hold!r}"
             )
-        unknown = set(self.exact_subproblems) - {"cahn_hilliard", "elastic_tensor", "navier_stokes"}
-        if unknown or not self.exact_subproblems:
+        if not self.exact_subproblems or not set(self.exact_subproblems) <= set(SUBPROBLEMS):
             raise ParameterError(
-                "exact_subproblems must be a non-empty list of 'cahn_hilliard', 'elastic_tensor', "
-                f"'navier_stokes', got {list(self.exact_subproblems)!r}"
+                f"exact_subproblems must be a non-empty list of {', '.join(map(repr, SUBPROBLEMS))}, "
+                f"got {list(self.exact_subproblems)!r}"
             )
         if self.stall_window < 2:
             raise ParameterError(f"stall_window must be >= 2, got {self.stall_window!r}")

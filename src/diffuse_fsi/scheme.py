@@ -359,12 +359,13 @@ def time_steps(
                 cuts += 1
                 step_dt *= 0.5
         finally:
-            if exact_retry or held:
+            exact = exact_retry or held  # the step ended on exact sweeps
+            if exact:
                 fallback(True, control.exact_subproblems)  # type: ignore[misc]
         problem.finish_step()
         t += step_dt
         n += 1
-        streak = streak + 1 if (exact_retry or held) else 0
+        streak = streak + 1 if exact else 0
         if control.grow_after > 0:
             if cuts:
                 current, easy = step_dt, 0
