@@ -285,7 +285,9 @@ class SubIterationControl:
     refresh_every: int = 1
     #: with frozen operators: after this many consecutive steps on exact sweeps
     #: (frozen sweeps failed and were retried), start the next ``exact_hold`` steps
-    #: with exact sweeps, then try frozen ones again (0: always try them first)
+    #: with exact sweeps, then try frozen ones again (0: always try them first); a
+    #: step converging on frozen sweeps ends the streak only if it took at most
+    #: ``grow_iterations`` sweeps
     exact_after: int = 2
     exact_hold: int = 10
     #: the sub-problems that exact sweeps (the retry of a failed frozen step, the held

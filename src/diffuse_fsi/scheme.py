@@ -298,7 +298,8 @@ def time_steps(
     ``control.exact_after`` consecutive steps on exact sweeps, the next
     ``control.exact_hold`` steps skip the frozen attempt that would fail anyway, and
     the step after them tries frozen operators again (a step that converges with
-    them ends the streak). The step controller then (``control.grow_after = 0``) returns to
+    them in at most ``control.grow_iterations`` sweeps ends the streak; a slower one
+    does not, and a slow probe continues the hold). The step controller then (``control.grow_after = 0``) returns to
     ``dt`` at the next step, or (``grow_after = K > 0``) keeps the cut step and
     doubles it after K consecutive steps converging in at most
     ``control.grow_iterations`` sweeps, never beyond ``dt``. The last step is
@@ -365,7 +366,16 @@ def time_steps(
         problem.finish_step()
         t += step_dt
         n += 1
-        streak = streak + 1 if exact else 0
+        if exact:
+            streak += 1
+        elif result.iterations <= control.grow_iterations:
+            streak = 0  # frozen sweeps converged easily: the streak ends
+        elif streak >= control.exact_after:
+            streak += 1  # a probe that converged slowly keeps the hold
+        # else: a slow frozen step neither ends nor extends a streak below exact_after
+        # (measured on the paper-ε Case 1 at Δt = 5e-5: frozen attempts failed and
+        # converged in 23–25 sweeps on alternate steps, so a streak that any converged
+        # frozen step ended never reached exact_after, nor Δt its doubling)
         if control.grow_after > 0:
             if cuts:
                 current, easy = step_dt, 0

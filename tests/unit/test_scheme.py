@@ -573,6 +573,30 @@ def test_exact_sweeps_are_held_after_repeated_frozen_failures():
     assert all(i.exact_retry and not i.exact_held for i in infos)
 
 
+def test_slow_frozen_steps_do_not_end_the_streak():
+    """Frozen sweeps that fail and converge slowly (> grow_iterations) on alternate
+    steps (the paper-ε Case 1 at Δt = 5e-5): the slow steps neither end nor extend
+    the streak, so it reaches exact_after and the following steps are held; a probe
+    that converges slowly keeps the hold, a probe that converges easily ends it."""
+    fake = FrozenFake()
+    control = SubIterationControl(tol=1e-8, max_iter=60, cut_steps=True, operators="frozen",
+                                  exact_after=2, exact_hold=2, grow_iterations=8)  # fmt: skip
+    infos = []
+    for info in time_steps(fake, dt=0.1, t_end=1.0, control=control):
+        infos.append(info)
+        if info.step <= 2:
+            fake.frozen_rate_now = 0.5 if info.step == 1 else 1.5  # step 2 slow, step 3 fails
+        elif info.step == 5:
+            fake.frozen_rate_now = 0.5  # the probe at step 6 converges slowly
+        elif info.step == 8:
+            fake.frozen_rate_now = 0.1  # the probe at step 9 converges easily
+    assert infos[1].subiterations > 8 and not infos[1].exact_retry  # slow, converged frozen
+    assert [i.exact_retry for i in infos] == [True, False, True, False, False, False, False, False, False, False]
+    assert [i.exact_held for i in infos] == [False, False, False, True, True, False, True, True, False, False]
+    assert [i.exact_streak for i in infos] == [1, 1, 2, 3, 4, 5, 6, 7, 0, 0]
+    assert infos[5].subiterations > 8 and infos[8].subiterations <= 8
+
+
 def test_exact_hold_state_carries_over_a_restart():
     """Continuing with exact_streak_start = exact_streak of the last step gives the
     uninterrupted sequence of held and retried steps."""
