@@ -267,6 +267,10 @@ class SubIterationControl:
     #: converge in at most ``grow_iterations`` sweeps (never beyond the nominal Δt)
     grow_after: int = 0
     grow_iterations: int = 8
+    #: back-off of the growth: a doubled Δt whose first step is cut doubles the
+    #: easy steps the next growth waits for, up to ``grow_after · 2**grow_backoff``;
+    #: a doubled Δt whose first step passes resets it (0: always ``grow_after``)
+    grow_backoff: int = 4
     #: "current": every sweep assembles and factorises each sub-problem's operator
     #: with the latest iterate (the paper's Algorithm 1). "frozen": the operators are
     #: assembled and factorised at the first sweep of a step and reused; the later
@@ -323,6 +327,8 @@ class SubIterationControl:
             raise ParameterError(
                 f"grow_after must be >= 0 and grow_iterations >= 1, got {self.grow_after!r}, {self.grow_iterations!r}"
             )
+        if self.grow_backoff < 0:
+            raise ParameterError(f"grow_backoff must be >= 0, got {self.grow_backoff!r}")
         if self.exact_after < 0 or self.exact_hold < 1:
             raise ParameterError(
                 f"exact_after must be >= 0 and exact_hold >= 1, got {self.exact_after!r}, {self.exact_hold!r}"

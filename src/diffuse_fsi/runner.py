@@ -38,6 +38,10 @@ from mpi4py import MPI
 
 from diffuse_fsi.config import Case, dump_toml, to_dict
 from diffuse_fsi.scheme import SubIterationError, time_steps
+
+#: the step controller's state, checkpointed: (next_dt, easy_steps, exact_streak,
+#: grow_backoff, grew) of the last step (:class:`diffuse_fsi.scheme.StepInfo`)
+Controller = tuple[float | None, int, int, int, bool]
 from diffuse_fsi.timing import PhaseTimer
 
 FIELD_GROUPS = {
@@ -187,7 +191,7 @@ class Checkpoint:
     def _portable(self, rank: int, size: int) -> Path:
         return self.dir / f"portable_rank{rank:04d}_of_{size:04d}.npz"
 
-    def save(self, problem: Any, step: int, t: float, controller: tuple[float | None, int, int] = (None, 0, 0)) -> None:
+    def save(self, problem: Any, step: int, t: float, controller: Controller = (None, 0, 0, 0, False)) -> None:
         self.dir.mkdir(parents=True, exist_ok=True)
         arrays = {}
         portable = {}
@@ -203,6 +207,7 @@ class Checkpoint:
                 portable[f"{group}_{key}"] = levels[key].x.array[:n_owned]
         meta = {"step": step, "t": t, "dt_prev": problem.dt_prev, "mass_target": problem.mass_target,
                 "next_dt": controller[0], "easy_steps": controller[1], "exact_streak": controller[2],
+                "grow_backoff": controller[3], "grew": controller[4],
                 "key_origin": origin, "key_quantum": quantum}  # fmt: skip
         points = problem.mesh_points
         if points is not None and self.comm.rank == 0:
@@ -257,7 +262,8 @@ class Checkpoint:
             meta = self._load_portable(problem, int(size))
         problem.dt_prev = meta["dt_prev"]
         problem.mass_target = meta["mass_target"]
-        controller = (meta.get("next_dt"), int(meta.get("easy_steps", 0)), int(meta.get("exact_streak", 0)))
+        controller = (meta.get("next_dt"), int(meta.get("easy_steps", 0)), int(meta.get("exact_streak", 0)),
+                      int(meta.get("grow_backoff", 0)), bool(meta.get("grew", False)))  # fmt: skip
         return int(meta["step"]), float(meta["t"]), controller
 
     def _mismatch(self, what: str) -> ValueError:
@@ -411,7 +417,7 @@ def run(
         problem.mesh_points = points
         diagnostics = Diagnostics(problem)
     step0, t0 = 0, 0.0
-    controller: tuple[float | None, int, int] = (None, 0, 0)  # step controller state, kept across restarts and remeshes
+    controller: Controller = (None, 0, 0, 0, False)  # step controller state, kept across restarts and remeshes
     csv_path = out / "timeseries.csv"
     if restart:
         with timer("setup", "restart_load"):
@@ -474,8 +480,10 @@ def run(
             for info in time_steps(driver, dt=case.time.dt, t_end=t_end, t0=t, step0=step,
                                    control=case.subiterations, should_stop=stopper,
                                    dt_start=controller[0], easy_start=controller[1],
-                                   dt_limit=cfl_limit, exact_streak_start=controller[2]):  # fmt: skip
-                step, t, controller = info.step, info.t, (info.next_dt, info.easy_steps, info.exact_streak)
+                                   dt_limit=cfl_limit, exact_streak_start=controller[2],
+                                   grow_backoff_start=controller[3], grew_start=controller[4]):  # fmt: skip
+                step, t = info.step, info.t
+                controller = (info.next_dt, info.easy_steps, info.exact_streak, info.grow_backoff, info.grew)
                 iters.append(info.subiterations)
                 row = {"step": info.step, "t": info.t, "dt": info.dt, "subiterations": info.subiterations,
                        "status": info.status, "cuts": info.cuts}  # fmt: skip
@@ -497,6 +505,8 @@ def run(
                     msg = f"step {info.step}: " + ("frozen operators failed, exact sweeps; " if info.exact_retry else "")
                     msg += f"dt cut {info.cuts} time(s) to {info.dt:.4g}" if info.cuts else f"dt = {info.dt:.4g} kept"
                     msg += f" at t = {t_start:.6g} ({info.sweeps_total} sweeps in all)"
+                    if info.cuts and case.subiterations.grow_after > 0:
+                        msg += f"; the next doubling after {case.subiterations.grow_after * 2**info.grow_backoff} easy steps"
                     msg += "".join(f"\n    failed: {f}" for f in info.failures)
                     with open(out / "cuts.log", "a") as fh:
                         fh.write(msg + "\n")

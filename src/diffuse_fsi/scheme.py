@@ -273,6 +273,8 @@ class StepInfo:
     failures: tuple[str, ...] = ()  # each failed attempt: Δt, operators, outcome, sweeps, last increments
     exact_held: bool = False  # exact sweeps from the start: frozen ones failed in the steps before
     exact_streak: int = 0  # consecutive steps on exact sweeps (retried or held), the held-exact state
+    grow_backoff: int = 0  # the growth's back-off: the next doubling waits grow_after · 2**grow_backoff easy steps
+    grew: bool = False  # next_dt was just doubled: the next step tests it
 
 
 def time_steps(
@@ -288,6 +290,8 @@ def time_steps(
     easy_start: int = 0,
     dt_limit: Callable[[], float] | None = None,
     exact_streak_start: int = 0,
+    grow_backoff_start: int = 0,
+    grew_start: bool = False,
 ) -> Iterator[StepInfo]:
     """Advance from ``t0`` to ``t_end`` with steps ``dt``; yield after each step.
 
@@ -302,11 +306,14 @@ def time_steps(
     does not, and a slow probe continues the hold). The step controller then (``control.grow_after = 0``) returns to
     ``dt`` at the next step, or (``grow_after = K > 0``) keeps the cut step and
     doubles it after K consecutive steps converging in at most
-    ``control.grow_iterations`` sweeps, never beyond ``dt``. The last step is
+    ``control.grow_iterations`` sweeps, never beyond ``dt``; a doubled Δt cut at its
+    first step makes the next doubling wait twice as many easy steps (up to
+    ``control.grow_backoff`` times), one that passes resets the wait. The last step is
     shortened to land on ``t_end``. ``should_stop`` is polled after each step.
     ``dt_start`` (default ``dt``) and ``easy_start`` are the controller's state to
     begin with (a restart continues with ``next_dt`` and ``easy_steps`` of the last step),
-    as is ``exact_streak_start`` (its ``exact_streak``).
+    as are ``exact_streak_start``, ``grow_backoff_start`` and ``grew_start`` (its
+    ``exact_streak``, ``grow_backoff`` and ``grew``).
     ``dt_limit`` (a Courant condition, say) is polled before each step and caps it
     without changing the controller's state.
     """
@@ -321,6 +328,7 @@ def time_steps(
     # (problem.use_frozen_operators(False, control.exact_subproblems)) before Δt is cut
     fallback = getattr(problem, "use_frozen_operators", None) if control.operators == "frozen" else None
     streak = exact_streak_start
+    backoff, grew = grow_backoff_start, grew_start
     while t < t_end - tiny:
         step_dt = min(current, t_end - t) if dt_limit is None else min(current, dt_limit(), t_end - t)
         cuts = 0
@@ -377,16 +385,21 @@ def time_steps(
         # converged in 23–25 sweeps on alternate steps, so a streak that any converged
         # frozen step ended never reached exact_after, nor Δt its doubling)
         if control.grow_after > 0:
+            if grew:  # this step tested a doubled Δt
+                # (measured on the paper-ε Case 1 at t = 0.092-0.096: Δt = 1e-4 diverged at
+                # every 4th step, each time after 3 easy steps at 5e-5)
+                backoff = min(backoff + 1, control.grow_backoff) if cuts else 0
+                grew = False
             if cuts:
                 current, easy = step_dt, 0
             elif result.iterations <= control.grow_iterations:
                 easy += 1
-                if easy >= control.grow_after and current < dt:
-                    current, easy = min(2.0 * current, dt), 0
+                if easy >= control.grow_after * 2**backoff and current < dt:
+                    current, easy, grew = min(2.0 * current, dt), 0, True
             else:
                 easy = 0
         next_dt = current if control.grow_after > 0 else dt
         yield StepInfo(n, t, step_dt, result.iterations, result.status, result.last, cuts, next_dt, easy,
-                       sweeps_total, exact_retry, tuple(failures), held, streak)  # fmt: skip
+                       sweeps_total, exact_retry, tuple(failures), held, streak, backoff, grew)  # fmt: skip
         if should_stop is not None and should_stop():
             return

@@ -49,10 +49,12 @@ def test_restart_equals_uninterrupted(tmp_path):
     assert float(a[-1]["velocity_y"]) < 0.0
     assert max(abs(float(r["mass_drift_rel"])) for r in a) < 1e-12
     assert (part / "case.toml").exists()
-    # the step controller's state is checkpointed: Δt, easy steps, the held-exact streak
+    # the step controller's state is checkpointed: Δt, easy steps, the held-exact
+    # streak, the growth's back-off
     with np.load(part / "checkpoint" / "rank0000_of_0001.npz") as data:
         meta = json.loads(str(data["meta"]))
     assert (meta["step"], meta["next_dt"], meta["exact_streak"]) == (4, 2e-4, 0)
+    assert (meta["grow_backoff"], meta["grew"]) == (0, False)
     assert [r["exact_held"] for r in b] == ["0"] * 4
     # an unchanged restart is logged as such and keeps no second case file
     assert (part / "restarts.log").read_text() == "restart at step 2, t = 0.0004: case unchanged\n"

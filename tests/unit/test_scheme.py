@@ -438,8 +438,9 @@ class HardPhaseFake(FakeProblem):
 def test_step_controller_keeps_the_cut_step_and_grows_it_back():
     """grow_after = 2: after the cut to 0.025 the controller stays there, tries 0.05
     after two easy steps (fails and is cut in the hard phase), and once the hard
-    phase is over grows back to the nominal 0.1 and stays there."""
-    control = SubIterationControl(max_iter=12, cut_steps=True, max_cuts=6, grow_after=2, grow_iterations=20)
+    phase is over grows back to the nominal 0.1 and stays there (without back-off)."""
+    control = SubIterationControl(max_iter=12, cut_steps=True, max_cuts=6, grow_after=2, grow_iterations=20,
+                                  grow_backoff=0)  # fmt: skip
     fake = HardPhaseFake({"v": 0.2, "phi": 0.2}, offset=1e-2)
     infos = list(time_steps(fake, dt=0.1, t_end=1.0, control=control))
     assert infos[-1].t == pytest.approx(1.0, abs=1e-12)
@@ -457,6 +458,27 @@ def test_step_controller_keeps_the_cut_step_and_grows_it_back():
     assert sum(i.cuts for i in infos) == attempts
 
 
+def test_growth_backs_off_after_a_doubled_step_is_cut():
+    """grow_backoff: a doubled Δt cut at its first step doubles the easy steps the
+    next doubling waits for (2, then 4, then 8); a doubled Δt that passes resets the
+    wait. In the hard phase this saves failed attempts."""
+    control = SubIterationControl(max_iter=12, cut_steps=True, max_cuts=6, grow_after=2, grow_iterations=20)
+    assert control.grow_backoff == 4
+    fake = HardPhaseFake({"v": 0.2, "phi": 0.2}, offset=1e-2)
+    infos = list(time_steps(fake, dt=0.1, t_end=1.0, control=control))
+    cut_at = [round(i.t, 6) for i in infos if i.cuts]
+    # the first cut is the nominal step; then doubled steps fail after 2 and 4 easy steps
+    assert cut_at == [0.025, 0.1, 0.225]
+    assert [i.grow_backoff for i in infos if i.cuts] == [0, 1, 2]
+    # after 8 easy steps the doubling (at t = 0.425, past the hard phase) passes: the wait resets
+    first_grown = next(i for i in infos if i.dt > 0.03)
+    assert first_grown.t == pytest.approx(0.475) and first_grown.grow_backoff == 0
+    assert [i.dt for i in infos[-4:-1]] == pytest.approx([0.1, 0.1, 0.1])
+    plain = HardPhaseFake({"v": 0.2, "phi": 0.2}, offset=1e-2)
+    plain_infos = list(time_steps(plain, dt=0.1, t_end=1.0, control=replace(control, grow_backoff=0)))
+    assert len(fake.prepared) - len(infos) == 4 < len(plain.prepared) - len(plain_infos) == 5
+
+
 def test_step_controller_state_carries_over_a_restart():
     """Stopping after step k and continuing with dt_start = next_dt of step k gives the
     uninterrupted sequence of step sizes (restarts and remeshes do this)."""
@@ -467,11 +489,13 @@ def test_step_controller_state_carries_over_a_restart():
     first = []
     for info in time_steps(fake, dt=0.1, t_end=1.0, control=control):
         first.append(info)
-        if len(first) == 5:
+        if info.grew and info.grow_backoff == 1:  # the back-off state mid-way
             break
     last = first[-1]
+    assert last.grew and last.grow_backoff == 1 and len(first) < len(full)
     rest = [i.dt for i in time_steps(fake, dt=0.1, t_end=1.0, t0=last.t, step0=last.step, control=control,
-                                     dt_start=last.next_dt, easy_start=last.easy_steps)]  # fmt: skip
+                                     dt_start=last.next_dt, easy_start=last.easy_steps,
+                                     grow_backoff_start=last.grow_backoff, grew_start=last.grew)]  # fmt: skip
     assert [i.dt for i in first] + rest == pytest.approx(full, abs=1e-15)
 
 
