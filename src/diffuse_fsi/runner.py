@@ -38,11 +38,11 @@ from mpi4py import MPI
 
 from diffuse_fsi.config import Case, dump_toml, to_dict
 from diffuse_fsi.scheme import SubIterationError, time_steps
+from diffuse_fsi.timing import PhaseTimer
 
 #: the step controller's state, checkpointed: (next_dt, easy_steps, exact_streak,
 #: grow_backoff, grew) of the last step (:class:`diffuse_fsi.scheme.StepInfo`)
 Controller = tuple[float | None, int, int, int, bool]
-from diffuse_fsi.timing import PhaseTimer
 
 FIELD_GROUPS = {
     # name: (function(s) in the problem, unit note)
@@ -506,7 +506,8 @@ def run(
                     msg += f"dt cut {info.cuts} time(s) to {info.dt:.4g}" if info.cuts else f"dt = {info.dt:.4g} kept"
                     msg += f" at t = {t_start:.6g} ({info.sweeps_total} sweeps in all)"
                     if info.cuts and case.subiterations.grow_after > 0:
-                        msg += f"; the next doubling after {case.subiterations.grow_after * 2**info.grow_backoff} easy steps"
+                        wait = case.subiterations.grow_after * 2**info.grow_backoff
+                        msg += f"; the next doubling after {wait} easy steps"
                     msg += "".join(f"\n    failed: {f}" for f in info.failures)
                     with open(out / "cuts.log", "a") as fh:
                         fh.write(msg + "\n")

@@ -272,8 +272,8 @@ class StepInfo:
     exact_retry: bool = False  # frozen operators failed at this Δt and exact sweeps were used
     failures: tuple[str, ...] = ()  # each failed attempt: Δt, operators, outcome, sweeps, last increments
     exact_held: bool = False  # exact sweeps from the start: frozen ones failed in the steps before
-    exact_streak: int = 0  # consecutive steps on exact sweeps (retried or held), the held-exact state
-    grow_backoff: int = 0  # the growth's back-off: the next doubling waits grow_after · 2**grow_backoff easy steps
+    exact_streak: int = 0  # consecutive steps on exact sweeps (retried, held) or slow probes
+    grow_backoff: int = 0  # the next doubling waits grow_after · 2**grow_backoff easy steps
     grew: bool = False  # next_dt was just doubled: the next step tests it
 
 
@@ -303,13 +303,13 @@ def time_steps(
     ``control.exact_hold`` steps skip the frozen attempt that would fail anyway, and
     the step after them tries frozen operators again (a step that converges with
     them in at most ``control.grow_iterations`` sweeps ends the streak; a slower one
-    does not, and a slow probe continues the hold). The step controller then (``control.grow_after = 0``) returns to
-    ``dt`` at the next step, or (``grow_after = K > 0``) keeps the cut step and
-    doubles it after K consecutive steps converging in at most
-    ``control.grow_iterations`` sweeps, never beyond ``dt``; a doubled Δt cut at its
-    first step makes the next doubling wait twice as many easy steps (up to
-    ``control.grow_backoff`` times), one that passes resets the wait. The last step is
-    shortened to land on ``t_end``. ``should_stop`` is polled after each step.
+    does not, and a slow probe continues the hold). The step controller then
+    (``control.grow_after = 0``) returns to ``dt`` at the next step, or
+    (``grow_after = K > 0``) keeps the cut step and doubles it after K consecutive
+    steps converging in at most ``control.grow_iterations`` sweeps, never beyond
+    ``dt``; a doubled Δt cut at its first step makes the next doubling wait twice as
+    many easy steps (up to ``control.grow_backoff`` times), one that passes resets
+    the wait. The last step is shortened to land on ``t_end``. ``should_stop`` is polled after each step.
     ``dt_start`` (default ``dt``) and ``easy_start`` are the controller's state to
     begin with (a restart continues with ``next_dt`` and ``easy_steps`` of the last step),
     as are ``exact_streak_start``, ``grow_backoff_start`` and ``grew_start`` (its

@@ -615,7 +615,7 @@ def test_slow_frozen_steps_do_not_end_the_streak():
         elif info.step == 8:
             fake.frozen_rate_now = 0.1  # the probe at step 9 converges easily
     assert infos[1].subiterations > 8 and not infos[1].exact_retry  # slow, converged frozen
-    assert [i.exact_retry for i in infos] == [True, False, True, False, False, False, False, False, False, False]
+    assert [i.exact_retry for i in infos] == [True, False, True] + [False] * 7
     assert [i.exact_held for i in infos] == [False, False, False, True, True, False, True, True, False, False]
     assert [i.exact_streak for i in infos] == [1, 1, 2, 3, 4, 5, 6, 7, 0, 0]
     assert infos[5].subiterations > 8 and infos[8].subiterations <= 8
