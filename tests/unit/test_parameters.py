@@ -259,7 +259,7 @@ def test_viscosity_interpolation_rejections():
         Physics(viscosity_interpolation="harmonic", mu_S=0.0)
 
 
-@pytest.mark.parametrize("kwargs", [{"grow_after": -1}, {"grow_iterations": 0}])
+@pytest.mark.parametrize("kwargs", [{"grow_after": -1}, {"grow_iterations": 0}, {"grow_backoff": -1}])
 def test_step_controller_rejections(kwargs):
     with pytest.raises(ParameterError, match="grow"):
         SubIterationControl(**kwargs)
