@@ -74,7 +74,7 @@ def main() -> None:
         problem = build_problem(case, comm)
     problem.mesh_points = points
     step, t0, controller = ckpt.load(problem)
-    dt = controller[0] or case.time.dt
+    dt = controller.next_dt or case.time.dt
     if case.time.cfl > 0:
         dt = min(dt, problem.convective_dt(case.time.cfl, case.time.cfl_where))
     dt *= args.dt_scale

@@ -29,7 +29,7 @@ import gc
 import json
 import signal
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
 
@@ -37,12 +37,8 @@ import numpy as np
 from mpi4py import MPI
 
 from diffuse_fsi.config import Case, dump_toml, to_dict
-from diffuse_fsi.scheme import SubIterationError, time_steps
+from diffuse_fsi.scheme import ControllerState, SubIterationError, time_steps
 from diffuse_fsi.timing import PhaseTimer
-
-#: the step controller's state, checkpointed: (next_dt, easy_steps, exact_streak,
-#: grow_backoff, grew) of the last step (:class:`diffuse_fsi.scheme.StepInfo`)
-Controller = tuple[float | None, int, int, int, bool]
 
 FIELD_GROUPS = {
     # name: (function(s) in the problem, unit note)
@@ -191,7 +187,9 @@ class Checkpoint:
     def _portable(self, rank: int, size: int) -> Path:
         return self.dir / f"portable_rank{rank:04d}_of_{size:04d}.npz"
 
-    def save(self, problem: Any, step: int, t: float, controller: Controller = (None, 0, 0, 0, False)) -> None:
+    def save(
+        self, problem: Any, step: int, t: float, controller: ControllerState = ControllerState()
+    ) -> None:
         self.dir.mkdir(parents=True, exist_ok=True)
         arrays = {}
         portable = {}
@@ -206,9 +204,7 @@ class Checkpoint:
                 arrays[f"{group}_{key}"] = levels[key].x.array
                 portable[f"{group}_{key}"] = levels[key].x.array[:n_owned]
         meta = {"step": step, "t": t, "dt_prev": problem.dt_prev, "mass_target": problem.mass_target,
-                "next_dt": controller[0], "easy_steps": controller[1], "exact_streak": controller[2],
-                "grow_backoff": controller[3], "grew": controller[4],
-                "key_origin": origin, "key_quantum": quantum}  # fmt: skip
+                **asdict(controller), "key_origin": origin, "key_quantum": quantum}  # fmt: skip
         points = problem.mesh_points
         if points is not None and self.comm.rank == 0:
             # the interface points the current mesh was built from (diffuse_fsi.remesh)
@@ -262,8 +258,9 @@ class Checkpoint:
             meta = self._load_portable(problem, int(size))
         problem.dt_prev = meta["dt_prev"]
         problem.mass_target = meta["mass_target"]
-        controller = (meta.get("next_dt"), int(meta.get("easy_steps", 0)), int(meta.get("exact_streak", 0)),
-                      int(meta.get("grow_backoff", 0)), bool(meta.get("grew", False)))  # fmt: skip
+        # (a checkpoint of an older version lacks the later keys: their defaults)
+        controller = ControllerState(**{f.name: meta[f.name] for f in fields(ControllerState)
+                                        if f.name in meta})  # fmt: skip
         return int(meta["step"]), float(meta["t"]), controller
 
     def _mismatch(self, what: str) -> ValueError:
@@ -417,7 +414,7 @@ def run(
         problem.mesh_points = points
         diagnostics = Diagnostics(problem)
     step0, t0 = 0, 0.0
-    controller: Controller = (None, 0, 0, 0, False)  # step controller state, kept across restarts and remeshes
+    controller = ControllerState()  # step controller state, kept across restarts and remeshes
     csv_path = out / "timeseries.csv"
     if restart:
         with timer("setup", "restart_load"):
@@ -479,11 +476,8 @@ def run(
                 driver = MonolithicProblem(problem)
             for info in time_steps(driver, dt=case.time.dt, t_end=t_end, t0=t, step0=step,
                                    control=case.subiterations, should_stop=stopper,
-                                   dt_start=controller[0], easy_start=controller[1],
-                                   dt_limit=cfl_limit, exact_streak_start=controller[2],
-                                   grow_backoff_start=controller[3], grew_start=controller[4]):  # fmt: skip
-                step, t = info.step, info.t
-                controller = (info.next_dt, info.easy_steps, info.exact_streak, info.grow_backoff, info.grew)
+                                   controller=controller, dt_limit=cfl_limit):  # fmt: skip
+                step, t, controller = info.step, info.t, info.controller
                 iters.append(info.subiterations)
                 row = {"step": info.step, "t": info.t, "dt": info.dt, "subiterations": info.subiterations,
                        "status": info.status, "cuts": info.cuts}  # fmt: skip

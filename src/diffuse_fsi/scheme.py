@@ -255,6 +255,18 @@ def fixed_point(problem: CoupledProblem, control: SubIterationControl, *, warm: 
             accelerated.set_iterate(anderson.update(*accelerated.iterate_pair()))
 
 
+@dataclass(frozen=True)
+class ControllerState:
+    """The step controller's state after a step: what the next step (and a restart,
+    or a remesh) continues with. Checkpointed key by key."""
+
+    next_dt: float | None = None  # Δt for the next step (None: the nominal Δt)
+    easy_steps: int = 0  # easy steps since the last change of Δt
+    exact_streak: int = 0  # consecutive steps on exact sweeps (retried, held) or slow probes
+    grow_backoff: int = 0  # the next doubling waits grow_after · 2**grow_backoff easy steps
+    grew: bool = False  # next_dt was just doubled: the next step tests it
+
+
 @dataclass
 class StepInfo:
     """One accepted step."""
@@ -266,15 +278,20 @@ class StepInfo:
     status: str  # converged | stalled
     increments: dict[str, float]
     cuts: int = 0
-    next_dt: float = 0.0  # the step controller's state: Δt for the next step,
+    next_dt: float = 0.0  # the step controller's state (ControllerState): Δt for the next step,
     easy_steps: int = 0  # and the count of easy steps since the last change
     sweeps_total: int = 0  # sweeps of every attempt of the step (failed ones and retries too)
     exact_retry: bool = False  # frozen operators failed at this Δt and exact sweeps were used
     failures: tuple[str, ...] = ()  # each failed attempt: Δt, operators, outcome, sweeps, last increments
     exact_held: bool = False  # exact sweeps from the start: frozen ones failed in the steps before
-    exact_streak: int = 0  # consecutive steps on exact sweeps (retried, held) or slow probes
-    grow_backoff: int = 0  # the next doubling waits grow_after · 2**grow_backoff easy steps
-    grew: bool = False  # next_dt was just doubled: the next step tests it
+    exact_streak: int = 0  # the held-exact streak,
+    grow_backoff: int = 0  # the growth's back-off,
+    grew: bool = False  # and whether next_dt was just doubled
+
+    @property
+    def controller(self) -> ControllerState:
+        """The step controller's state after this step."""
+        return ControllerState(self.next_dt, self.easy_steps, self.exact_streak, self.grow_backoff, self.grew)
 
 
 def time_steps(
@@ -286,12 +303,8 @@ def time_steps(
     step0: int = 0,
     control: SubIterationControl = SubIterationControl(),
     should_stop: Callable[[], bool] | None = None,
-    dt_start: float | None = None,
-    easy_start: int = 0,
+    controller: ControllerState = ControllerState(),
     dt_limit: Callable[[], float] | None = None,
-    exact_streak_start: int = 0,
-    grow_backoff_start: int = 0,
-    grew_start: bool = False,
 ) -> Iterator[StepInfo]:
     """Advance from ``t0`` to ``t_end`` with steps ``dt``; yield after each step.
 
@@ -309,11 +322,10 @@ def time_steps(
     steps converging in at most ``control.grow_iterations`` sweeps, never beyond
     ``dt``; a doubled Δt cut at its first step makes the next doubling wait twice as
     many easy steps (up to ``control.grow_backoff`` times), one that passes resets
-    the wait. The last step is shortened to land on ``t_end``. ``should_stop`` is polled after each step.
-    ``dt_start`` (default ``dt``) and ``easy_start`` are the controller's state to
-    begin with (a restart continues with ``next_dt`` and ``easy_steps`` of the last step),
-    as are ``exact_streak_start``, ``grow_backoff_start`` and ``grew_start`` (its
-    ``exact_streak``, ``grow_backoff`` and ``grew``).
+    the wait. The last step is shortened to land on ``t_end``. ``should_stop`` is
+    polled after each step. ``controller`` is the controller's state to begin with
+    (a restart continues with ``StepInfo.controller`` of the last step; its
+    ``next_dt`` defaults to ``dt``).
     ``dt_limit`` (a Courant condition, say) is polled before each step and caps it
     without changing the controller's state.
     """
@@ -322,13 +334,12 @@ def time_steps(
     t = t0
     n = step0
     tiny = 1e-9 * dt
-    current = dt if dt_start is None else min(dt_start, dt)
-    easy = easy_start
+    current = dt if controller.next_dt is None else min(controller.next_dt, dt)
+    easy = controller.easy_steps
     # with frozen operators, a failed attempt is retried once with exact sweeps
     # (problem.use_frozen_operators(False, control.exact_subproblems)) before Δt is cut
     fallback = getattr(problem, "use_frozen_operators", None) if control.operators == "frozen" else None
-    streak = exact_streak_start
-    backoff, grew = grow_backoff_start, grew_start
+    streak, backoff, grew = controller.exact_streak, controller.grow_backoff, controller.grew
     while t < t_end - tiny:
         step_dt = min(current, t_end - t) if dt_limit is None else min(current, dt_limit(), t_end - t)
         cuts = 0

@@ -480,7 +480,7 @@ def test_growth_backs_off_after_a_doubled_step_is_cut():
 
 
 def test_step_controller_state_carries_over_a_restart():
-    """Stopping after step k and continuing with dt_start = next_dt of step k gives the
+    """Stopping after step k and continuing with controller = the state of step k gives the
     uninterrupted sequence of step sizes (restarts and remeshes do this)."""
     control = SubIterationControl(max_iter=12, cut_steps=True, grow_after=2, grow_iterations=20)
     full = [i.dt for i in time_steps(HardPhaseFake({"v": 0.2, "phi": 0.2}, offset=1e-2), dt=0.1, t_end=1.0,
@@ -494,8 +494,7 @@ def test_step_controller_state_carries_over_a_restart():
     last = first[-1]
     assert last.grew and last.grow_backoff == 1 and len(first) < len(full)
     rest = [i.dt for i in time_steps(fake, dt=0.1, t_end=1.0, t0=last.t, step0=last.step, control=control,
-                                     dt_start=last.next_dt, easy_start=last.easy_steps,
-                                     grow_backoff_start=last.grow_backoff, grew_start=last.grew)]  # fmt: skip
+                                     controller=last.controller)]  # fmt: skip
     assert [i.dt for i in first] + rest == pytest.approx(full, abs=1e-15)
 
 
@@ -622,7 +621,7 @@ def test_slow_frozen_steps_do_not_end_the_streak():
 
 
 def test_exact_hold_state_carries_over_a_restart():
-    """Continuing with exact_streak_start = exact_streak of the last step gives the
+    """Continuing with the controller state of the last step (its exact_streak) gives the
     uninterrupted sequence of held and retried steps."""
     control = SubIterationControl(tol=1e-8, max_iter=20, cut_steps=True, operators="frozen",
                                   exact_after=2, exact_hold=3)  # fmt: skip
@@ -634,7 +633,7 @@ def test_exact_hold_state_carries_over_a_restart():
             break
     rest = [(i.exact_retry, i.exact_held)
             for i in time_steps(FrozenFake(), dt=0.1, t_end=1.0, t0=info.t, step0=info.step, control=control,
-                                exact_streak_start=info.exact_streak)]  # fmt: skip
+                                controller=info.controller)]  # fmt: skip
     assert first + rest == full
     assert full.count((False, True)) == 6  # steps 3-5 and 7-9 held, 1, 2, 6, 10 retried
 
