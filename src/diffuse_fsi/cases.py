@@ -16,16 +16,12 @@ import numpy as np
 import ufl
 from mpi4py import MPI
 
+from diffuse_fsi import config
 from diffuse_fsi import mesh as meshing
 from diffuse_fsi.config import Case, ConfigError, load_case, velocity_value
+from diffuse_fsi.expressions import Expression, to_ufl
 from diffuse_fsi.parameters import SolverOptions
 from diffuse_fsi.problem import FSIProblem, InitialData, PhaseDirichlet, VelocityDirichlet
-
-_MATH = {
-    name: getattr(ufl, name)
-    for name in ("sin", "cos", "tan", "exp", "ln", "sqrt", "tanh", "sinh", "cosh", "atan", "erf")
-}
-_MATH.update({"pi": math.pi, "abs": abs, "log": ufl.ln})
 
 
 def builtin_case_files() -> dict[str, Path]:
@@ -46,16 +42,11 @@ def resolve_case_path(name_or_path: str) -> Path:
     return files[name_or_path]
 
 
-def parse_expression(text: str, x: Any, t: Any, eps: float) -> Any:
-    """A UFL expression from a string of x, y, z, t, eps and the usual functions."""
-    names = dict(_MATH)
-    names.update({"x": x[0], "y": x[1], "t": t, "eps": eps})
-    if len(x) > 2:
-        names["z"] = x[2]
-    try:
-        return eval(compile(text, "<case expression>", "eval"), {"__builtins__": {}}, names)  # noqa: S307
-    except Exception as exc:  # a user typo: name it
-        raise ConfigError(f"cannot evaluate expression {text!r}: {exc}") from None
+def parse_expression(text: str, x: Any, t: Any, eps: float, key: str = "expression") -> Any:
+    """A UFL expression from a string of x, y (, z), t, eps, the constants pi and e and
+    the functions of :mod:`diffuse_fsi.expressions` (parsed and checked, never
+    executed); a refused string raises ConfigError naming ``key``."""
+    return to_ufl(config.parse_expression(text, key, len(x)), x, t, eps)
 
 
 def signed_distance_ufl(case: Case, x: Any) -> Any:
@@ -145,9 +136,12 @@ def build_problem(case: Case, comm: MPI.Comm = MPI.COMM_WORLD, msh: Any = None, 
             # a zero Constant on the mesh: UFL folds ``c + 0.0 * x[0]`` to the number c,
             # and an expression without a domain cannot be compiled (a constant lid)
             zero = fem.Constant(msh, 0.0)
+            exprs = tuple(
+                config.parse_expression(c, f"boundary.{wall}.velocity[{j}]", d) for j, c in enumerate(comps)
+            )
 
-            def value(x: Any, t: Any, comps: tuple[str, ...] = comps, zero: Any = zero) -> Any:
-                return ufl.as_vector([parse_expression(c, x, t, eps) + zero for c in comps])
+            def value(x: Any, t: Any, exprs: tuple[Expression, ...] = exprs, zero: Any = zero) -> Any:
+                return ufl.as_vector([to_ufl(e, x, t, eps) + zero for e in exprs])
 
             velocity_bcs.append(VelocityDirichlet(facets, value))
         elif kind == "no-slip":
@@ -158,7 +152,8 @@ def build_problem(case: Case, comm: MPI.Comm = MPI.COMM_WORLD, msh: Any = None, 
             phase_bcs.append(PhaseDirichlet(facets, bc.phi_value))
 
     if case.initial.phi:
-        phi0 = lambda x: parse_expression(case.initial.phi, x, 0.0, eps) + 0.0 * x[0]  # noqa: E731
+        phi_expr = config.parse_expression(case.initial.phi, "initial.phi", d)
+        phi0 = lambda x: to_ufl(phi_expr, x, 0.0, eps) + 0.0 * x[0]  # noqa: E731
     elif case.bodies:
         if case.initial.profile == "tanh":
             phi0 = lambda x: ufl.tanh(signed_distance_ufl(case, x) / (math.sqrt(2.0) * eps))  # noqa: E731

@@ -4,7 +4,10 @@ Precedence: defaults < case file < ``--set key=value`` (dotted keys, values in
 TOML syntax: ``--set physics.mu_F=0.01``, ``--set boundary.top.velocity=[1.0, 0.0]``).
 Unknown keys and wrong types are errors naming the key; values are converted by
 the declared field type (a TOML string "false" is not a bool). Every range check
-runs here, before any compute. The resolved case is written next to the results
+runs here, before any compute; so do the checks that keep a case file data:
+expressions are parsed by :mod:`diffuse_fsi.expressions` (never executed), PETSc
+options pass an allow-list (:func:`check_solver_options`) and ``case.name`` is a
+plain directory name. The resolved case is written next to the results
 (:func:`dump_toml`) and can be loaded again unchanged.
 
 See ``docs/cases.md`` for the key-by-key reference.
@@ -14,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 import tomllib
 import types
 import typing
@@ -21,6 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from diffuse_fsi import expressions
 from diffuse_fsi.parameters import (
     Discretisation,
     ParameterError,
@@ -140,7 +145,8 @@ class Output:
 @dataclass(frozen=True)
 class Numerics:
     """``mass_correction``: after each step add c·(1 − φ²)₊ to φ with c chosen so
-    that ∫φ equals its initial value (SPEC §6.7). ``scheme``: "partitioned"
+    that ∫φ equals its initial value (docs/theory/departures.md, "Mass of φ and
+    the mass correction"). ``scheme``: "partitioned"
     (Algorithm 1) or "monolithic" (the same half-step system by Newton, SNES;
     :mod:`diffuse_fsi.monolithic`; Galerkin terms only)."""
 
@@ -317,6 +323,7 @@ def validate(case: Case) -> Case:
     """Cross-section checks (each message names the key)."""
     d = case.domain.dim
     dom = case.domain
+    check_name(case.case.name)
     if d not in (2, 3):
         raise ConfigError(f"domain.lower: 2 or 3 coordinates expected, got {d}")
     for name in ("upper", "cells"):
@@ -358,6 +365,8 @@ def validate(case: Case) -> Case:
                 raise ConfigError(f"{key} lies (partly) outside the domain: center {body.center}, extent {axes}")
     if case.initial.profile not in ("tanh", "sharp"):
         raise ConfigError(f"initial.profile must be tanh or sharp, got {case.initial.profile!r}")
+    if case.initial.phi:
+        parse_expression(case.initial.phi, "initial.phi", d)
     for wall, bc in case.boundary.items():
         if wall not in WALLS[d]:
             raise ConfigError(f"boundary.{wall}: unknown wall; walls are {', '.join(WALLS[d])}")
@@ -368,6 +377,13 @@ def validate(case: Case) -> Case:
                 )
         elif len(bc.velocity) != d:
             raise ConfigError(f"boundary.{wall}.velocity: {d} components expected, got {bc.velocity!r}")
+        else:
+            for j, comp in enumerate(bc.velocity):
+                key = f"boundary.{wall}.velocity[{j}]"
+                if isinstance(comp, str):
+                    parse_expression(comp, key, d)
+                elif not math.isfinite(comp):
+                    raise ConfigError(f"{key} must be finite, got {comp!r}")
         if bc.phi not in ("neumann", "dirichlet"):
             raise ConfigError(f"boundary.{wall}.phi must be neumann or dirichlet, got {bc.phi!r}")
     m = case.mesh
@@ -389,7 +405,119 @@ def validate(case: Case) -> Case:
     o = case.output
     if o.fields_every < 0 or o.checkpoint_every < 0:
         raise ConfigError("output.fields_every and output.checkpoint_every must be >= 0 (0: off)")
+    for table in ("cahn_hilliard", "elastic_tensor", "navier_stokes"):
+        check_solver_options(table, getattr(case.solvers, table))
     return case
+
+
+# --- data, not code ----------------------------------------------------------------
+
+#: ``case.name`` names the default output directory ``results/NAME``
+NAME_PATTERN = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9_.-]*")
+
+
+def check_name(name: str) -> None:
+    """``case.name``: letters, digits, ``-``, ``_`` and ``.`` (not first): one plain
+    directory name, no path separators, no ``..``, not hidden."""
+    if not NAME_PATTERN.fullmatch(name):
+        raise ConfigError(
+            f"case.name must be letters, digits, '-', '_' and '.' (not first), e.g. my-case_2, got {name!r}"
+        )
+
+
+def parse_expression(text: str, key: str, dim: int) -> expressions.Expression:
+    """Parse and check the expression ``text`` of ``key`` (variables x, y (, z), t, eps
+    in ``dim`` dimensions); a refused one raises ConfigError naming the key."""
+    try:
+        return expressions.parse(text, key, names=expressions.case_variables(dim))
+    except expressions.ExpressionError as exc:
+        raise ConfigError(str(exc)) from None
+
+
+#: prefixes of sub-solvers, stripped (any number of times) before the option is checked
+_SUBSOLVER_PREFIX = re.compile(r"fieldsplit_[A-Za-z0-9]+_|sub_|mg_levels_(?:[0-9]+_)?|mg_coarse_")
+#: the KSP options accepted (Krylov method, tolerances, restarts, sides, norms)
+KSP_OPTIONS: frozenset[str] = frozenset({
+    "ksp_type", "ksp_rtol", "ksp_atol", "ksp_divtol", "ksp_max_it", "ksp_min_it",
+    "ksp_gmres_restart", "ksp_gmres_modifiedgramschmidt", "ksp_gmres_classicalgramschmidt",
+    "ksp_gmres_cgs_refinement_type", "ksp_gmres_preallocate", "ksp_norm_type", "ksp_pc_side",
+    "ksp_initial_guess_nonzero", "ksp_reuse_preconditioner", "ksp_error_if_not_converged",
+    "ksp_converged_use_initial_residual_norm", "ksp_richardson_scale", "ksp_chebyshev_eigenvalues",
+    "ksp_chebyshev_esteig", "ksp_chebyshev_esteig_steps", "ksp_lgmres_augment", "ksp_bcgsl_ell",
+    "ksp_diagonal_scale", "ksp_diagonal_scale_fix", "ksp_knoll",
+})  # fmt: skip
+#: the PC options accepted: the type, and the families of these preconditioners
+PC_OPTIONS: frozenset[str] = frozenset({"pc_type", "pc_use_amat"})
+PC_FAMILIES: tuple[str, ...] = (
+    "pc_factor_", "pc_fieldsplit_", "pc_gamg_", "pc_mg_", "pc_asm_", "pc_gasm_", "pc_bjacobi_", "pc_jacobi_",
+    "pc_sor_",
+)  # fmt: skip
+#: MUMPS controls ICNTL(N) / CNTL(N); ICNTL(1-3) are output units, ICNTL(22) out-of-core files
+_MUMPS = re.compile(r"mat_mumps_(icntl|cntl)_([0-9]+)")
+_MUMPS_ICNTL = frozenset(range(4, 61)) - {22}
+_MUMPS_CNTL = frozenset(range(1, 16))
+#: refused anywhere in a key, even under an allowed family: options that view, print,
+#: log or write files, read option files, or load code (python types)
+REFUSED_WORDS: tuple[str, ...] = (
+    "view", "monitor", "log", "options_file", "file", "draw", "history", "python", "_test", "dump",
+    "matlab", "binary", "info", "save",
+)  # fmt: skip
+#: the project's own keys per table (not PETSc options; consumed before PETSc sees the table)
+OWN_OPTIONS: dict[str, dict[str, type]] = {"cahn_hilliard": {"swap_rows": bool}}
+_OPTION_KEY = re.compile(r"[A-Za-z0-9_]+")
+_OPTION_VALUE = re.compile(r"[A-Za-z0-9_.+-]*")
+_ALLOWED_OPTIONS = (
+    "allowed: KSP settings (ksp_type, ksp_rtol, ksp_atol, ksp_max_it, ksp_gmres_restart, ...; "
+    "docs/cases.md, Solver options), pc_type and pc_factor_/fieldsplit_/gamg_/mg_/asm_/gasm_/bjacobi_/"
+    "jacobi_/sor_*, mat_mumps_icntl_N and mat_mumps_cntl_N, each also under the prefixes "
+    "fieldsplit_<split>_, sub_, mg_levels_, mg_coarse_"
+)
+
+
+def petsc_option_allowed(name: str) -> bool:
+    """Whether the PETSc option ``name`` (without the leading ``-``) is on the allow-list."""
+    if not _OPTION_KEY.fullmatch(name) or any(word in name for word in REFUSED_WORDS):
+        return False
+    rest = name
+    while m := _SUBSOLVER_PREFIX.match(rest):
+        rest = rest[m.end():]
+    if rest in KSP_OPTIONS or rest in PC_OPTIONS:
+        return True
+    if any(rest.startswith(family) and len(rest) > len(family) for family in PC_FAMILIES):
+        return True
+    mumps = _MUMPS.fullmatch(rest)
+    if mumps:
+        return int(mumps.group(2)) in (_MUMPS_ICNTL if mumps.group(1) == "icntl" else _MUMPS_CNTL)
+    return False
+
+
+def check_solver_options(table: str, options: dict[str, Any]) -> None:
+    """The PETSc options of ``solvers.<table>``: every key on the allow-list
+    (:func:`petsc_option_allowed`), every value a boolean, number or plain word."""
+    own = OWN_OPTIONS.get(table, {})
+    for name, value in options.items():
+        key = f"solvers.{table}.{name}"
+        if name in own:
+            if not isinstance(value, own[name]):
+                raise ConfigError(f"{key}: expected {own[name].__name__}, got {value!r}")
+            continue
+        if name.startswith("-"):
+            raise ConfigError(f"{key}: write PETSc option names without the leading '-'")
+        others = [t for t, keys in OWN_OPTIONS.items() if name in keys]
+        if others:
+            raise ConfigError(f"{key}: applies to solvers.{others[0]} only")
+        if not petsc_option_allowed(name):
+            raise ConfigError(
+                f"{key}: not an allowed PETSc option (options that view, monitor, log or write files, "
+                f"read option files or load code, and unknown options are refused; {_ALLOWED_OPTIONS})"
+            )
+        if not isinstance(value, (bool, int, float, str)):
+            raise ConfigError(f"{key}: expected a string, number or boolean, got {value!r}")
+        if isinstance(value, str) and (not _OPTION_VALUE.fullmatch(value) or "python" in value.lower()):
+            raise ConfigError(
+                f"{key}: {value!r} is not an allowed option value (letters, digits and _ . + - only; "
+                "no paths, viewers or python types)"
+            )
 
 
 def velocity_value(wall: Wall) -> tuple[str, ...] | None:

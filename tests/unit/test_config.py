@@ -95,3 +95,160 @@ def test_parse_override_types():
     assert parse_override("a=union-jack") == (["a"], "union-jack")  # bare word -> string
     with pytest.raises(ConfigError):
         parse_override("novalue")
+
+
+# --- case files are data: expressions, PETSc options, names --------------------------
+
+
+@pytest.fixture
+def no_mesh(monkeypatch):
+    """Fail if a mesh is built: the checks below run when the case is loaded."""
+    import diffuse_fsi.cases as cases
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("a mesh was built before the case was refused")
+
+    monkeypatch.setattr(cases, "build_mesh", refuse)
+    monkeypatch.setattr(cases.meshing, "rectangle", refuse)
+
+
+@pytest.mark.parametrize(
+    "phi, what",
+    [
+        ("tanhh(x)", "unknown function 'tanhh' at column 1"),
+        ("().__class__.__base__.__subclasses__()", "attribute access '.__subclasses__'"),
+        ("__import__('os').system('true')", "attribute access '.system'"),
+        ("x + z", "unknown name 'z' at column 5"),  # 2D
+        ("tanh((x - 0.5)/eps", "syntax error"),
+    ],
+)
+def test_bad_initial_phi_is_refused_on_load(phi, what, no_mesh):
+    with pytest.raises(ConfigError) as err:
+        load_case({"initial": {"phi": phi}})
+    assert str(err.value).startswith(f"initial.phi: {what}"), str(err.value)
+
+
+def test_initial_phi_and_lid_expressions_are_accepted():
+    phi = "0.5*(1 - tanh((sqrt((x-0.5)**2+(y-0.7)**2)-0.2)/(sqrt(2)*eps)))"
+    assert load_case({"initial": {"phi": phi}}).initial.phi == phi
+    case = load_case(builtin_case_files()["lid-driven-cavity"])
+    assert case.boundary["top"].velocity == ("tanh(2*t)", 0.0)
+    three = {"domain": {"lower": [0, 0, 0], "upper": [1, 1, 1], "cells": [2, 2, 2]},
+             "physics": {"body_force": [0, 0, 0]}, "initial": {"phi": "z - 0.5 if x < 0.5 else t"},
+             "boundary": {"top": {"velocity": ["z*(1 - z)", 0, "sin(pi*x)"]}}}  # fmt: skip
+    assert load_case(three).boundary["top"].velocity[2] == "sin(pi*x)"
+
+
+@pytest.mark.parametrize(
+    "velocity, key, what",
+    [
+        ('["tanhh(2*t)", 0.0]', "boundary.top.velocity[0]", "unknown function 'tanhh'"),
+        ('[0.0, "open(\'x\')"]', "boundary.top.velocity[1]", "unknown function 'open'"),
+        ('[0.0, "x.real"]', "boundary.top.velocity[1]", "attribute access '.real'"),
+        ("[inf, 0.0]", "boundary.top.velocity[0]", "must be finite"),
+    ],
+)
+def test_bad_lid_expression_names_the_component(velocity, key, what, no_mesh):
+    with pytest.raises(ConfigError) as err:
+        load_case(builtin_case_files()["lid-driven-cavity"], [f"boundary.top.velocity={velocity}"])
+    assert str(err.value).startswith((f"{key}: {what}", f"{key} {what}")), str(err.value)
+
+
+@pytest.mark.parametrize(
+    "table, option, value",
+    [
+        ("navier_stokes", "options_file", "opts"),
+        ("navier_stokes", "log_view", True),
+        ("navier_stokes", "ksp_view", True),
+        ("elastic_tensor", "ksp_monitor", True),
+        ("navier_stokes", "fieldsplit_u_ksp_view", True),
+        ("cahn_hilliard", "pc_python_type", "mod.PC"),
+        ("navier_stokes", "foo_bar", 1),
+        ("navier_stokes", "ksp_converged_reason", True),
+        ("navier_stokes", "pc_mg_dump_matlab", True),
+        ("navier_stokes", "mat_mumps_icntl_22", 1),  # out-of-core: temporary files
+        ("navier_stokes", "viewer_binary_filename", "x"),
+        ("navier_stokes", "-ksp_type", "cg"),
+        ("navier_stokes", "ksp_type=cg -log_view", True),
+        ("navier_stokes", "swap_rows", True),  # cahn_hilliard only
+    ],
+)
+def test_refused_petsc_options_name_the_key(table, option, value):
+    with pytest.raises(ConfigError) as err:
+        load_case({"solvers": {table: {option: value}}})
+    assert str(err.value).startswith(f"solvers.{table}.{option}: "), str(err.value)
+    with pytest.raises(ConfigError, match=rf"^solvers\.{table}\."):  # the same through --set
+        load_case(BALL, [f"solvers.{table}={{{tomllib_key(option)} = {toml_value(value)}}}"])
+
+
+def tomllib_key(name: str) -> str:
+    return name if name.replace("_", "a").isalnum() else f'"{name}"'
+
+
+def toml_value(value: object) -> str:
+    return ("true" if value else "false") if isinstance(value, bool) else repr(value).replace("'", '"')
+
+
+@pytest.mark.parametrize(
+    "value", ['"/tmp/x"', '"ascii:out.txt"', '"a b"', '"python"', "[1, 2]", '{a = 1}']
+)
+def test_refused_petsc_option_values(value):
+    with pytest.raises(ConfigError) as err:
+        load_case(BALL, [f"solvers.navier_stokes.pc_type={value}"])
+    assert str(err.value).startswith("solvers.navier_stokes.pc_type: "), str(err.value)
+
+
+def test_refused_petsc_option_from_a_file(tmp_path):
+    text = BALL.read_text() + '\n[solvers.navier_stokes]\nksp_type = "gmres"\nksp_view = "ascii:/tmp/x"\n'
+    path = tmp_path / "case.toml"
+    path.write_text(text)
+    with pytest.raises(ConfigError, match=r"^solvers\.navier_stokes\.ksp_view: not an allowed PETSc option"):
+        load_case(path)
+
+
+def test_accepted_petsc_options():
+    options = {
+        "ksp_type": "fgmres", "ksp_rtol": 1e-10, "ksp_max_it": 200, "ksp_initial_guess_nonzero": True,
+        "pc_type": "fieldsplit", "pc_fieldsplit_type": "schur", "pc_fieldsplit_schur_fact_type": "full",
+        "fieldsplit_u_ksp_type": "preonly", "fieldsplit_u_pc_type": "gamg",
+        "fieldsplit_u_pc_gamg_threshold": 0.02,
+        "fieldsplit_u_mg_levels_ksp_type": "chebyshev", "fieldsplit_u_mg_levels_pc_type": "jacobi",
+        "fieldsplit_p_sub_pc_type": "ilu", "sub_pc_factor_levels": 1, "pc_factor_mat_solver_type": "mumps",
+        "mat_mumps_icntl_14": 80, "mat_mumps_cntl_1": 0.01, "mg_coarse_pc_type": "lu",
+    }  # fmt: skip
+    case = load_case({"solvers": {"navier_stokes": options, "cahn_hilliard": {"swap_rows": True}}})
+    assert case.solvers.navier_stokes == options
+    for name, path in builtin_case_files().items():  # every shipped case and preset
+        case = load_case(path)
+        for preset in case.presets:
+            load_case(path, preset=preset)
+
+
+@pytest.mark.parametrize("name", ["../x", "a/b", ".hidden", "", "..", "a b", "x\\y", "/abs", "ü"])
+def test_case_name_refused(name):
+    with pytest.raises(ConfigError, match=r"^case\.name"):
+        load_case({"case": {"name": name}})
+
+
+@pytest.mark.parametrize("name", ["falling-ball-case1", "run_2.b", "case", "-x", "A1"])
+def test_case_name_accepted(name):
+    assert load_case({"case": {"name": name}}).case.name == name
+
+
+@pytest.mark.parametrize(
+    "section, key",
+    [('[initial]\nphi = "tanhh(x)"\n', "initial.phi"),
+     ('[boundary.top]\nvelocity = ["tanh(2*t).real", 0.0]\n', "boundary.top.velocity[0]"),
+     ('[solvers.navier_stokes]\noptions_file = "x"\n', "solvers.navier_stokes.options_file"),
+     ('[case]\nname = "../escape"\n', "case.name")],
+)  # fmt: skip
+def test_cli_run_refuses_a_bad_case_in_one_line(section, key, tmp_path, capsys, no_mesh):
+    from diffuse_fsi.cli import main
+
+    path = tmp_path / "bad.toml"
+    path.write_text(section)
+    out = tmp_path / "o"
+    assert main(["run", str(path), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith(f"diffuse-fsi: error: {key}"), err
+    assert not out.exists()
