@@ -1,5 +1,5 @@
 """Per-sweep increments of one time step from a run's checkpoint, under variants of
-the sub-iteration control (the contact-step study of the README).
+the sub-iteration control (the contact-step measurements of docs/performance.md).
 
     .venv/bin/python bench/sweep_history.py RUN_DIR base acceleration=aitken \\
         acceleration=anderson,refresh_ratio=0.0 acceleration=none,operators=current
@@ -30,7 +30,8 @@ from mpi4py import MPI
 
 from diffuse_fsi.cases import build_problem
 from diffuse_fsi.config import load_case
-from diffuse_fsi.runner import Checkpoint
+from diffuse_fsi.io.checkpoint import CheckpointSet, CheckpointStore
+from diffuse_fsi.runner import controller_from
 from diffuse_fsi.scheme import fixed_point
 
 
@@ -64,7 +65,7 @@ def main() -> None:
     args = ap.parse_args()
     comm = MPI.COMM_WORLD
     case = load_case(args.run_dir / "case.toml", args.set)
-    ckpt = Checkpoint(args.run_dir / "checkpoint", comm)
+    ckpt = CheckpointSet(CheckpointStore(args.run_dir / "checkpoint", comm).select(), comm)
     points = ckpt.load_points() if case.mesh.remesh_every else None
     if points is not None:
         from diffuse_fsi import remesh
@@ -73,7 +74,8 @@ def main() -> None:
     else:
         problem = build_problem(case, comm)
     problem.mesh_points = points
-    step, t0, controller = ckpt.load(problem)
+    meta = ckpt.load(problem)
+    step, t0, controller = int(meta["step"]), float(meta["t"]), controller_from(meta)
     dt = controller.next_dt or case.time.dt
     if case.time.cfl > 0:
         dt = min(dt, problem.convective_dt(case.time.cfl, case.time.cfl_where))

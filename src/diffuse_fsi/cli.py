@@ -55,6 +55,7 @@ def build_parser() -> argparse.ArgumentParser:
     conv.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                       help="override stabilisation.*, subiterations.* or physics.* (e.g. stabilisation.supg_B=1), repeatable")  # fmt: skip
     conv.add_argument("--quiet", action="store_true", help="no progress bar")
+    conv.add_argument("--overwrite", action="store_true", help="replace the results OUT holds")
     run = sub.add_parser("run", help="run a case (a built-in name or a .toml file)")
     run.add_argument("case", nargs="?", help="built-in case name or path to a case .toml")
     run.add_argument("--out", default=None, help="output directory (default results/NAME)")
@@ -63,6 +64,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="override a case key (TOML value), repeatable")  # fmt: skip
     run.add_argument("--end-time", type=float, default=None, help="stop at this time instead of time.end")
     run.add_argument("--restart", default=None, metavar="DIR", help="continue the run in DIR from its checkpoint")
+    run.add_argument("--overwrite", action="store_true",
+                     help="replace the run the output directory holds (its results are deleted)")  # fmt: skip
     run.add_argument("--quiet", action="store_true", help="no progress bar")
     st = sub.add_parser("study", help="run a case over a list of eps and tabulate contact time, rebound, ...")
     st.add_argument("case", help="built-in case name or path to a case .toml")
@@ -73,6 +76,9 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     st.add_argument("--end-time", type=float, default=None)
     st.add_argument("--out", default=None, help="output directory (default results/NAME-eps-study)")
+    st.add_argument("--continue", dest="resume", action="store_true",
+                    help="continue the study OUT holds: reuse its finished runs, restart the interrupted ones")  # fmt: skip
+    st.add_argument("--overwrite", action="store_true", help="replace the study OUT holds (its results are deleted)")
     st.add_argument("--quiet", action="store_true")
     tab = sub.add_parser("tabulate", help="the eps-study table and plot from existing run directories")
     tab.add_argument("dirs", nargs="+", metavar="DIR")
@@ -102,6 +108,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
     from diffuse_fsi.cases import build_mesh, check_resolution, load_builtin_or_file
     from diffuse_fsi.config import ConfigError, load_case
+    from diffuse_fsi.io.rundir import RunDirectoryError, refuse_existing
 
     try:
         if args.restart:
@@ -117,16 +124,28 @@ def _cmd_run(args: argparse.Namespace) -> int:
             out = Path(args.out) if args.out else Path("results") / case.case.name
         if args.end_time is not None and not args.end_time > 0:
             raise CLIError(f"--end-time must be > 0, got {args.end_time}")
+        if args.restart and args.overwrite:
+            raise CLIError("--restart and --overwrite exclude each other")
+        if not args.restart and not args.overwrite:
+            refuse_existing(out)
         # mesh resolution check before any time stepping
         check_resolution(case, build_mesh(case, MPI.COMM_WORLD))
-    except ConfigError as exc:
+    except (ConfigError, RunDirectoryError) as exc:
         raise CLIError(str(exc)) from None
 
-    from diffuse_fsi.runner import run
+    from diffuse_fsi.io.checkpoint import CheckpointError
+    from diffuse_fsi.runner import NonFiniteStateError, run
     from diffuse_fsi.scheme import SubIterationError
 
     try:
-        summary = run(case, out, restart=bool(args.restart), end_time=args.end_time, quiet=args.quiet)
+        summary = run(case, out, restart=bool(args.restart), overwrite=args.overwrite, end_time=args.end_time,
+                      quiet=args.quiet)  # fmt: skip
+    except (RunDirectoryError, CheckpointError) as exc:
+        raise CLIError(str(exc)) from None
+    except NonFiniteStateError as exc:
+        if MPI.COMM_WORLD.rank == 0:
+            print(f"diffuse-fsi: run failed: {exc}", file=sys.stderr)
+        return RUN_FAILED
     except SubIterationError as exc:
         if MPI.COMM_WORLD.rank == 0:
             print(
@@ -165,15 +184,20 @@ def _cmd_study(args: argparse.Namespace) -> int:
             scale.append((key.strip(), float(c)))
         except ValueError:
             raise CLIError(f"--scale {text!r}: expected KEY=number") from None
-    from diffuse_fsi.study import eps_overrides, format_table, run_study
+    from diffuse_fsi.study import eps_overrides, format_table, holds_study, run_study
 
     try:  # every case of the study is validated before the first is run
         cases = [load_builtin_or_file(args.case, eps_overrides(e, scale, args.set), args.preset) for e in eps_values]
     except ConfigError as exc:
         raise CLIError(str(exc)) from None
     out = Path(args.out) if args.out else Path("results") / f"{cases[0].case.name}-eps-study"
+    if args.resume and args.overwrite:
+        raise CLIError("--continue and --overwrite exclude each other")
+    if not (args.resume or args.overwrite) and holds_study(out):
+        raise CLIError(f"{out} already holds a study: continue it with --continue, or replace it with --overwrite")
     table = run_study(args.case, eps_values, out, scale=scale, overrides=args.set, preset=args.preset,
-                      end_time=args.end_time, quiet=args.quiet)  # fmt: skip
+                      end_time=args.end_time, quiet=args.quiet, resume=args.resume,
+                      overwrite=args.overwrite)  # fmt: skip
     if MPI.COMM_WORLD.rank == 0:
         print(format_table(table))
         print(f"wrote {out}/study.csv, study.json, study.png")
@@ -220,6 +244,8 @@ def _cmd_convergence(args: argparse.Namespace) -> int:
     except ConfigError as exc:
         raise CLIError(str(exc)) from None
     out = Path(args.out) if args.out else Path("results") / case.name
+    if (out / "convergence.json").exists() and not args.overwrite:
+        raise CLIError(f"{out} already holds a convergence study: replace it with --overwrite (or choose --out)")
 
     from diffuse_fsi.convergence import format_table, study, write_outputs
 

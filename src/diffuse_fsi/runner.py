@@ -37,6 +37,8 @@ import numpy as np
 from mpi4py import MPI
 
 from diffuse_fsi.config import Case, dump_toml, to_dict
+from diffuse_fsi.io.checkpoint import CheckpointSet, CheckpointStore
+from diffuse_fsi.io.rundir import RunDirectoryError, RunLock, clear_run, refuse_existing
 from diffuse_fsi.scheme import ControllerState, SubIterationError, time_steps
 from diffuse_fsi.timing import PhaseTimer
 
@@ -83,227 +85,6 @@ class _Stopper:
     def restore(self) -> None:
         if self._old is not None:
             signal.signal(signal.SIGINT, self._old)
-
-
-_GROUPS = (("ch", "W_ch"), ("B", "V_B"), ("ns", "W_ns"))
-
-
-def _subspaces(problem: Any, group: str) -> list[tuple[int, Any, np.ndarray]]:
-    """(index, collapsed space, dofs in the group's space) of each field of a group:
-    the problem's own collapsed sub-spaces and maps."""
-    if group == "ch":
-        return [(0, problem.V_phi, problem.map_phi), (1, problem.V_m, problem.map_m)]
-    if group == "ns":
-        return [(0, problem.V_v, problem.map_v), (1, problem.V_p, problem.map_p)]
-    imap, bs = problem.V_B.dofmap.index_map, problem.V_B.dofmap.index_map_bs
-    return [(0, problem.V_B, np.arange((imap.size_local + imap.num_ghosts) * bs))]
-
-
-def _dof_places(problem: Any, group: str, space: str) -> tuple[np.ndarray, np.ndarray]:
-    """Where each local dof (unrolled, owned and ghost) of a group's space sits,
-    independently of the partition: (sub-space, component) as int rows, and its
-    coordinates; computed once per problem (mesh)."""
-    cache = problem.__dict__.setdefault("_dof_places", {})
-    if group not in cache:
-        V = getattr(problem, space)
-        size = (V.dofmap.index_map.size_local + V.dofmap.index_map.num_ghosts) * V.dofmap.index_map_bs
-        ids = np.zeros((size, 2), dtype=np.int64)
-        coords = np.zeros((size, 3))
-        for i, Vi, dofs in _subspaces(problem, group):
-            bs = Vi.dofmap.index_map_bs
-            j = np.arange(dofs.size)
-            ids[dofs] = np.column_stack([np.full(j.size, i), j % bs])
-            coords[dofs] = Vi.tabulate_dof_coordinates()[j // bs]
-        cache[group] = (ids, coords)
-    return cache[group]
-
-
-def _quantisation(problem: Any) -> tuple[list[float], float]:
-    """(origin, quantum) of the dof keys: the mesh's lower corner and 1e-9 of its extent
-    (keys fit in int32; dofs of one mesh are ≥ 1e-5 of the extent apart)."""
-    x = problem.mesh.geometry.x
-    comm = problem.comm
-    lo_local = x.min(axis=0) if x.size else np.full(3, np.inf)
-    hi_local = x.max(axis=0) if x.size else np.full(3, -np.inf)
-    lo = [comm.allreduce(float(v), op=MPI.MIN) for v in lo_local]
-    hi = [comm.allreduce(float(v), op=MPI.MAX) for v in hi_local]
-    return lo, 1e-9 * (max(h - low for h, low in zip(hi, lo)) or 1.0)
-
-
-def _keys(ids: np.ndarray, coords: np.ndarray, origin: Any, quantum: float, dtype: Any) -> np.ndarray:
-    q = np.round((coords - np.asarray(origin)) / quantum)
-    return np.ascontiguousarray(np.column_stack([ids, q]).astype(dtype))
-
-
-def _as_rows(keys: np.ndarray) -> np.ndarray:
-    """Key rows as one comparable item each (for sorting and searching)."""
-    keys = np.ascontiguousarray(keys)
-    return keys.view(np.dtype((np.void, keys.dtype.itemsize * keys.shape[1]))).ravel()
-
-
-def _match(saved: np.ndarray, local: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """For each local key row, its index in ``saved`` and whether one was found; a
-    coordinate that rounded to a neighbouring quantum on the other partition (an
-    ulp apart) is found by trying the ±1 neighbours of the unmatched rows."""
-    rows = _as_rows(saved)
-    order = np.argsort(rows)
-    sorted_rows = rows[order]
-
-    def lookup(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        r = _as_rows(keys)
-        pos = np.minimum(np.searchsorted(sorted_rows, r), rows.size - 1)
-        return order[pos], sorted_rows[pos] == r
-
-    index, ok = lookup(local)
-    if not ok.all():
-        import itertools
-
-        for offset in itertools.product((-1, 0, 1), repeat=local.shape[1] - 2):
-            todo = np.flatnonzero(~ok)
-            if todo.size == 0:
-                break
-            trial = local[todo].copy()
-            trial[:, 2:] += np.asarray(offset, dtype=local.dtype)
-            idx, hit = lookup(trial)
-            index[todo[hit]] = idx[hit]
-            ok[todo[hit]] = True
-    return index, ok
-
-
-class Checkpoint:
-    """Every time level the scheme needs. Two forms: per rank (``rank*_of_N.npz``, the
-    local arrays: a restart on the same N is exact), and portable
-    (``portable_rank*_of_N.npz``, the owned values with partition-independent dof keys:
-    a restart on another rank count matches them by key). A restart reads the most
-    recent checkpoint, preferring the exact form when both are as recent."""
-
-    def __init__(self, directory: Path, comm: MPI.Comm) -> None:
-        self.dir = directory
-        self.comm = comm
-
-    def _file(self) -> Path:
-        return self.dir / f"rank{self.comm.rank:04d}_of_{self.comm.size:04d}.npz"
-
-    def _portable(self, rank: int, size: int) -> Path:
-        return self.dir / f"portable_rank{rank:04d}_of_{size:04d}.npz"
-
-    def save(
-        self, problem: Any, step: int, t: float, controller: ControllerState = ControllerState()
-    ) -> None:
-        self.dir.mkdir(parents=True, exist_ok=True)
-        arrays = {}
-        portable = {}
-        origin, quantum = _quantisation(problem)
-        for group, space in _GROUPS:
-            levels = getattr(problem, group)
-            V = getattr(problem, space)
-            n_owned = V.dofmap.index_map.size_local * V.dofmap.index_map_bs
-            ids, coords = _dof_places(problem, group, space)
-            portable[f"keys_{group}"] = _keys(ids[:n_owned], coords[:n_owned], origin, quantum, np.int32)
-            for key in ("n", "nm1"):
-                arrays[f"{group}_{key}"] = levels[key].x.array
-                portable[f"{group}_{key}"] = levels[key].x.array[:n_owned]
-        meta = {"step": step, "t": t, "dt_prev": problem.dt_prev, "mass_target": problem.mass_target,
-                **asdict(controller), "key_origin": origin, "key_quantum": quantum}  # fmt: skip
-        points = problem.mesh_points
-        if points is not None and self.comm.rank == 0:
-            # the interface points the current mesh was built from (diffuse_fsi.remesh)
-            tmp_p = self.dir / "mesh_points.tmp.npy"
-            np.save(tmp_p, points)
-            tmp_p.replace(self.dir / "mesh_points.npy")
-        for target, data in ((self._file(), arrays), (self._portable(self.comm.rank, self.comm.size), portable)):
-            tmp = target.with_suffix(".tmp.npz")
-            np.savez(tmp, meta=json.dumps(meta), **data)
-            tmp.replace(target)
-        self.comm.Barrier()
-        # a restart from here factorises its operators afresh; so does the run that
-        # goes on, so that both continue identically (frozen operators reused over
-        # several steps, subiterations.refresh_every)
-        problem.refresh_operators()
-
-    def load_points(self) -> np.ndarray | None:
-        """The interface points of the checkpointed mesh (None: the case's own mesh)."""
-        path = self.dir / "mesh_points.npy"
-        return np.load(path) if path.exists() else None
-
-    @staticmethod
-    def _step_of(path: Path) -> int:
-        with np.load(path) as data:
-            return int(json.loads(str(data["meta"]))["step"])
-
-    def _candidates(self) -> list[tuple[int, int, str]]:
-        """(step, preference, kind) of every complete checkpoint set in the directory."""
-        out = []
-        exact = [self.dir / f"rank{r:04d}_of_{self.comm.size:04d}.npz" for r in range(self.comm.size)]
-        if all(p.exists() for p in exact):
-            out.append((min(self._step_of(p) for p in exact), 1, f"exact:{self.comm.size}"))
-        sizes = {int(p.stem.split("_of_")[1]) for p in self.dir.glob("portable_rank*_of_*.npz")}
-        for size in sizes:
-            files = [self._portable(r, size) for r in range(size)]
-            if all(p.exists() for p in files):
-                steps = {self._step_of(p) for p in files}
-                if len(steps) == 1:  # (a set interrupted while written is not used)
-                    out.append((steps.pop(), 0, f"portable:{size}"))
-        return out
-
-    def load(self, problem: Any) -> tuple[int, float, tuple[float | None, int, int]]:
-        choice = max(self._candidates(), default=None) if self.comm.rank == 0 else None
-        choice = self.comm.bcast(choice, root=0)
-        if choice is None:
-            raise FileNotFoundError(f"no checkpoint in {self.dir}")
-        kind, size = choice[2].split(":")
-        if kind == "exact":
-            meta = self._load_exact(problem)
-        else:
-            meta = self._load_portable(problem, int(size))
-        problem.dt_prev = meta["dt_prev"]
-        problem.mass_target = meta["mass_target"]
-        # (a checkpoint of an older version lacks the later keys: their defaults)
-        controller = ControllerState(**{f.name: meta[f.name] for f in fields(ControllerState)
-                                        if f.name in meta})  # fmt: skip
-        return int(meta["step"]), float(meta["t"]), controller
-
-    def _mismatch(self, what: str) -> ValueError:
-        return ValueError(
-            f"checkpoint in {self.dir} does not match this mesh ({what}): was the case changed, "
-            "or was the checkpoint written by a version that meshed differently?"
-        )
-
-    def _load_exact(self, problem: Any) -> dict[str, Any]:
-        data = np.load(self._file())
-        for group, _ in _GROUPS:
-            levels = getattr(problem, group)
-            for key in ("n", "nm1"):
-                arr = data[f"{group}_{key}"]
-                if arr.shape != levels[key].x.array.shape:
-                    raise self._mismatch(
-                        f"{group} level {key}: {arr.shape[0]} values, the mesh has {levels[key].x.array.shape[0]}"
-                    )
-                levels[key].x.array[:] = arr
-        return json.loads(str(data["meta"]))
-
-    def _load_portable(self, problem: Any, size: int) -> dict[str, Any]:
-        """Values written on ``size`` ranks, matched to this partition by dof key."""
-        files = [np.load(self._portable(r, size)) for r in range(size)]
-        meta = json.loads(str(files[0]["meta"]))
-        if "key_quantum" in meta:
-            origin, quantum = meta["key_origin"], meta["key_quantum"]
-        else:  # the first portable checkpoints: origin 0, 1e-10 of the extent, int64
-            origin, quantum = [0.0, 0.0, 0.0], 0.1 * _quantisation(problem)[1]
-        for group, space in _GROUPS:
-            levels = getattr(problem, group)
-            saved = np.concatenate([f[f"keys_{group}"] for f in files])
-            ids, coords = _dof_places(problem, group, space)
-            found, ok = _match(saved, _keys(ids, coords, origin, quantum, saved.dtype))
-            missing = int(self.comm.allreduce(int(np.count_nonzero(~ok)), op=MPI.SUM))
-            imap = getattr(problem, space).dofmap.index_map
-            n_global = imap.size_global * getattr(problem, space).dofmap.index_map_bs
-            if missing or saved.shape[0] != n_global:
-                raise self._mismatch(f"{group}: {saved.shape[0]} values saved, {n_global} dofs here, {missing} unmatched")
-            for key in ("n", "nm1"):
-                values = np.concatenate([f[f"{group}_{key}"] for f in files])
-                levels[key].x.array[:] = values[found]
-        return meta
 
 
 class FieldWriter:
@@ -376,23 +157,49 @@ def write_snapshot(problem: Any, directory: Path, t: float, step: int) -> None:
     )  # fmt: skip
 
 
+class NonFiniteStateError(RuntimeError):
+    """An accepted step produced NaN or Inf; the message names step, time, field and
+    the last good checkpoint."""
+
+
 def run(
     case: Case,
     out: Path,
     *,
     restart: bool = False,
+    overwrite: bool = False,
     end_time: float | None = None,
     quiet: bool = False,
     comm: MPI.Comm = MPI.COMM_WORLD,
 ) -> RunSummary:
-    """Run ``case`` into ``out`` (continuing from its checkpoint with ``restart``)."""
+    """Run ``case`` into ``out`` (continuing from its checkpoint with ``restart``).
+
+    A directory that already holds a run is refused (:class:`RunDirectoryError`)
+    unless ``restart`` (continue it) or ``overwrite`` (delete its outputs first);
+    while the run writes there it holds the directory's lock."""
+    out = Path(out)
+    with RunLock(out, comm):
+        error = None
+        if comm.rank == 0 and not restart:
+            if overwrite:
+                clear_run(out)
+            else:
+                try:
+                    refuse_existing(out)
+                except RunDirectoryError as exc:
+                    error = str(exc)
+        error = comm.bcast(error, root=0)
+        if error is not None:
+            raise RunDirectoryError(error)
+        return _run(case, out, restart=restart, end_time=end_time, quiet=quiet, comm=comm)
+
+
+def _run(case: Case, out: Path, *, restart: bool, end_time: float | None, quiet: bool, comm: MPI.Comm) -> RunSummary:
     from diffuse_fsi.cases import build_problem
     from diffuse_fsi.diagnostics import Diagnostics
 
     root = comm.rank == 0
-    out = Path(out)
     if root:
-        out.mkdir(parents=True, exist_ok=True)
         if not restart:
             (out / "case.toml").write_text(dump_toml(case))
         stop_file = out / "STOP"
@@ -401,10 +208,12 @@ def run(
     comm.Barrier()
     timer = PhaseTimer()
     t_wall = time.perf_counter()
-    ckpt = Checkpoint(out / "checkpoint", comm)
+    store = CheckpointStore(out / "checkpoint", comm)
+    # the set a restart continues from: the newest one that is complete and intact
+    chosen = CheckpointSet(store.select(), comm) if restart else None
     remesh_every = case.mesh.remesh_every
     with timer("setup", "build"):
-        points = ckpt.load_points() if (restart and remesh_every) else None
+        points = chosen.load_points() if (chosen is not None and remesh_every) else None
         if points is not None:
             from diffuse_fsi import remesh
 
@@ -418,7 +227,8 @@ def run(
     csv_path = out / "timeseries.csv"
     if restart:
         with timer("setup", "restart_load"):
-            step0, t0, controller = ckpt.load(problem)
+            meta = chosen.load(problem)
+        step0, t0, controller = int(meta["step"]), float(meta["t"]), controller_from(meta)
         if root:
             _record_restart(out, case, step0, t0)
             # the logs continue from the checkpoint: what a stopped or killed run wrote
@@ -430,9 +240,15 @@ def run(
     t_end = case.time.end if end_time is None else end_time
     timings = _Timings(out / "timings.json", timer, comm, step0, t_wall, carry=restart)
 
+    saved: list[tuple[int, Path]] = []  # the last checkpoint written: (step, set)
+
     def save_checkpoint() -> None:
         with timer("output", "checkpoint"):
-            ckpt.save(problem, step, t, controller)
+            saved[:] = [(step, store.save(problem, step, t, asdict(controller)))]
+        # a restart from here factorises its operators afresh; so does the run that
+        # goes on, so that both continue identically (frozen operators reused over
+        # several steps, subiterations.refresh_every)
+        problem.refresh_operators()
         timings.write(step)
 
     def field_writer(step: int) -> FieldWriter | None:
@@ -466,6 +282,8 @@ def run(
     t_row = time.perf_counter()  # wall_s of a row: the time since the previous row
     # the Courant cap (time.cfl); reads the current problem, which a remesh replaces
     cfl_limit = (lambda: problem.convective_dt(case.time.cfl, case.time.cfl_where)) if case.time.cfl > 0 else None
+    if step0 == 0:
+        save_checkpoint()  # from here on, a run killed at any moment can be continued
     try:
         while True:
             remesh_now = False
@@ -478,6 +296,13 @@ def run(
                                    control=case.subiterations, should_stop=stopper,
                                    controller=controller, dt_limit=cfl_limit):  # fmt: skip
                 step, t, controller = info.step, info.t, info.controller
+                bad = _non_finite_fields(problem)
+                if bad:
+                    k, where = saved[0]
+                    raise NonFiniteStateError(
+                        f"step {step} (t = {t:.6g}) produced non-finite values of {', '.join(bad)}; "
+                        f"the last good checkpoint is {where} (step {k})"
+                    )
                 iters.append(info.subiterations)
                 row = {"step": info.step, "t": info.t, "dt": info.dt, "subiterations": info.subiterations,
                        "status": info.status, "cuts": info.cuts}  # fmt: skip
@@ -553,6 +378,10 @@ def run(
         if root:
             (out / "FAILED").write_text(str(exc) + "\n")
         raise
+    except NonFiniteStateError as exc:  # the state is not saved: the last checkpoint stays the newest
+        if root:
+            (out / "FAILED").write_text(str(exc) + "\n")
+        raise
     finally:
         stopper.restore()
         if bar is not None:
@@ -576,6 +405,22 @@ def run(
         subiterations_mean=float(np.mean(iters)) if iters else 0.0,
         mass_drift_rel=(mass - mass0) / abs(mass0) if mass0 else mass - mass0,
     )
+
+
+def controller_from(meta: dict[str, Any]) -> ControllerState:
+    """The step controller's state stored in a checkpoint's meta (a checkpoint of an
+    older version lacks the later keys: their defaults)."""
+    return ControllerState(**{f.name: meta[f.name] for f in fields(ControllerState) if f.name in meta})
+
+
+def _non_finite_fields(problem: Any) -> list[str]:
+    """The fields of level n holding NaN or Inf on any rank (collective)."""
+    parts = (("phi", problem.ch["n"], problem.map_phi), ("m", problem.ch["n"], problem.map_m),
+             ("B", problem.B["n"], slice(None)), ("v", problem.ns["n"], problem.map_v),
+             ("p", problem.ns["n"], problem.map_p))  # fmt: skip
+    local = [not np.isfinite(f.x.array[where]).all() for _, f, where in parts]
+    flags = problem.comm.allreduce(np.array(local, dtype=np.int32), op=MPI.MAX)
+    return [name for (name, _, _), flag in zip(parts, flags, strict=True) if flag]
 
 
 def _max_speed(problem: Any) -> float:

@@ -1,5 +1,5 @@
-"""ε-studies (issue 5): one case run over a list of interface widths, with the mesh
-(and anything else) scaled with ε, and the contact quantities tabulated.
+"""ε-studies: one case run over a list of interface widths, with the mesh (and anything
+else) scaled with ε, and the contact quantities tabulated (docs/validation/example2.md).
 
     diffuse-fsi study falling-ball-case1 --eps 0.02,0.01,0.005 \\
         --scale mesh.band_h=1.0 --scale mesh.band_width=6.0 --end-time 0.1 --out results/eps-study
@@ -21,6 +21,8 @@ import json
 import math
 from pathlib import Path
 from typing import Any, Sequence
+
+from diffuse_fsi.io.rundir import RunDirectoryError, holds_run
 
 
 def contact_metrics(rows: Sequence[dict[str, Any]], h_contact: float) -> dict[str, float | None]:
@@ -95,9 +97,15 @@ def run_study(
     preset: str | None = None,
     end_time: float | None = None,
     quiet: bool = True,
+    resume: bool = False,
+    overwrite: bool = False,
     comm: Any = None,
 ) -> list[dict[str, Any]]:
-    """Run the study (see the module docstring); returns one row per ε."""
+    """Run the study (see the module docstring); returns one row per ε.
+
+    A directory that already holds a study is refused (:class:`RunDirectoryError`)
+    unless ``resume`` (finished members are reused, interrupted ones restarted from
+    their checkpoints) or ``overwrite`` (every member is run afresh)."""
     from mpi4py import MPI
 
     from diffuse_fsi.cases import load_builtin_or_file
@@ -106,6 +114,10 @@ def run_study(
 
     comm = comm if comm is not None else MPI.COMM_WORLD
     out = Path(out)
+    if not (resume or overwrite) and holds_study(out):
+        raise RunDirectoryError(
+            f"{out} already holds a study: continue it with --continue, or replace it with --overwrite"
+        )
     table = []
     for eps in eps_values:
         case = load_builtin_or_file(case_name, eps_overrides(eps, scale, overrides), preset)
@@ -113,17 +125,23 @@ def run_study(
         t_target = case.time.end if end_time is None else end_time
         status = "finished"
         series = rdir / "timeseries.csv"
-        previous = _read(series) if series.exists() else []
+        previous = _read(series) if (resume and series.exists()) else []
         if not (previous and float(previous[-1]["t"]) >= t_target - 1e-9 * case.time.dt):
-            restart = (rdir / "checkpoint").exists() and series.exists()
+            restart = resume and (rdir / "checkpoint").exists() and series.exists()
             try:
-                run(case, rdir, restart=restart, end_time=end_time, quiet=quiet, comm=comm)
+                run(case, rdir, restart=restart, overwrite=not restart, end_time=end_time, quiet=quiet, comm=comm)
             except SubIterationError as exc:
                 status = f"failed at t = {exc.t:.6g}"
         table.append(_entry(case, rdir, status))
     if comm.rank == 0:
         write_outputs(out, table)
     return table
+
+
+def holds_study(out: Path) -> bool:
+    """``out`` holds a study's table or one of its member runs."""
+    out = Path(out)
+    return (out / "study.json").exists() or any(holds_run(d) for d in out.glob("eps_*"))
 
 
 def _entry(case: Any, rdir: Path, status: str, rows: list[dict[str, str]] | None = None) -> dict[str, Any]:

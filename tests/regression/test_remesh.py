@@ -122,7 +122,7 @@ def test_restart_across_a_remesh_equals_uninterrupted(tmp_path):
         assert ra["cells"] == rb["cells"]
         for key in ("mass", "centroid_y", "velocity_y", "kinetic_energy"):
             assert float(rb[key]) == pytest.approx(float(ra[key]), rel=1e-10, abs=1e-14), (ra["step"], key)
-    assert (part / "checkpoint" / "mesh_points.npy").exists()
+    assert (sorted((part / "checkpoint").glob("step*"))[-1] / "mesh_points.npy").exists()
     assert list(b[0])[-1] == "wall_s" and [r["wall_s"] == "" for r in b] == [True] * 3 + [False] * 3
     assert [r["step"] for r in _rows(part / "remesh.csv")] == [r["step"] for r in _rows(tmp_path / "full" / "remesh.csv")] == ["2", "4"]
     assert (part / "cuts.log").read_text() == "step 1: dt cut 1 time(s) to 1e-4 at t = 0\n    failed: dt=0.0002 exact: max_iter\n"
@@ -205,7 +205,8 @@ def test_restart_on_another_rank_count_continues_the_run(tmp_path, mpi_runner):
     a = mpi_runner(head + f"OUT = {str(tmp_path / 'a')!r}\nRESTART = True\nEND = None\n" + MPI_RESTART)
     # 2 ranks -> 1 rank
     mpi_runner(head + f"OUT = {str(tmp_path / 'b')!r}\nRESTART = False\nEND = 0.0006\n" + MPI_RESTART)
-    assert not list((tmp_path / "b" / "checkpoint").glob("rank*_of_0001.npz"))
+    assert not list((tmp_path / "b" / "checkpoint").glob("step*/rank*_of_0001.npz"))
+    assert list((tmp_path / "b" / "checkpoint").glob("step*/rank*_of_0002.npz"))
     run(case, tmp_path / "b", restart=True, quiet=True)
     b = _rows(tmp_path / "b" / "timeseries.csv")
     for rows in (a, b):

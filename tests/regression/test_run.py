@@ -51,7 +51,9 @@ def test_restart_equals_uninterrupted(tmp_path):
     assert (part / "case.toml").exists()
     # the step controller's state is checkpointed: Δt, easy steps, the held-exact
     # streak, the growth's back-off
-    with np.load(part / "checkpoint" / "rank0000_of_0001.npz") as data:
+    newest = sorted((part / "checkpoint").glob("step*"))[-1]
+    assert newest.name == "step000000004"
+    with np.load(newest / "rank0000_of_0001.npz") as data:
         meta = json.loads(str(data["meta"]))
     assert (meta["step"], meta["next_dt"], meta["exact_streak"]) == (4, 2e-4, 0)
     assert (meta["grow_backoff"], meta["grew"]) == (0, False)
@@ -198,7 +200,7 @@ def test_portable_keys_match_across_a_rounding_boundary():
     search still pairs each dof with its own saved value (and no other)."""
     import numpy as np
 
-    from diffuse_fsi.runner import _keys, _match
+    from diffuse_fsi.io.checkpoint import _keys, _match
 
     rng = np.random.default_rng(1)
     quantum = 1e-9
