@@ -17,8 +17,14 @@ Output directory layout::
                          run segment, summed over restarts; rewritten at every checkpoint
     fields/*.bp          VTX (ParaView) time series of v, p, (φ, m), B on the output cadence
     snapshots/*.npz      φ and v at the snapshot times, per rank (figures are built from these)
-    checkpoint/          every time level the scheme needs (n and n−1), the step and time
+    checkpoint/          sets of every time level the scheme needs (n and n−1), the step, time
+                         and controller state, with checksums; the newest two are kept
+                         (diffuse_fsi.io.checkpoint)
     figures/             PNGs (diffuse-fsi plot DIR rebuilds them from the files alone)
+    restarts.log         one line per restart (what changed); case.until_stepN.toml the case
+                         that ran before a restart that changed it
+    FAILED               why the run stopped, when it failed
+    .lock                held while a run writes here (diffuse_fsi.io.rundir)
     STOP                 create this file to end the run cleanly after the current step
 """
 
