@@ -1,5 +1,6 @@
 """Cahn–Hilliard on one state of the 3D falling sphere: the shipped row-swapped Schur
-fieldsplit (FGMRES) against MUMPS LU, same matrix, same process (README table).
+fieldsplit (FGMRES) against MUMPS LU, same matrix, same process (the Cahn–Hilliard
+table of docs/performance.md, "Iterative solvers (3D)").
 
     .venv/bin/python bench/ch_iterative_vs_direct.py --cells 16 --eps 0.0625
 

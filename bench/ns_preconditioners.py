@@ -1,5 +1,5 @@
 """Navier–Stokes preconditioners on one state of the 3D falling sphere, same matrix,
-same process (the README's 3D table).
+same process (the Navier–Stokes table of docs/performance.md, "Iterative solvers (3D)").
 
     .venv/bin/python bench/ns_preconditioners.py --cells 16 --eps 0.0625
 

@@ -1,4 +1,5 @@
-"""The convergence study of Example 1 (SPEC §3): levels, table, JSON, CSV, figures."""
+"""The convergence study of Example 1 (docs/validation/example1.md): levels, table,
+JSON, CSV, figures."""
 
 from __future__ import annotations
 

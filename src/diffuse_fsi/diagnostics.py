@@ -1,6 +1,6 @@
 """Per-step diagnostics: body geometry and motion, gap to the bottom wall, mass of
-φ, and the terms of the paper's diffuse-interface energy law (SPEC §5, the CSV
-time series).
+φ, and the terms of the paper's diffuse-interface energy law (the columns of
+``timeseries.csv``: docs/outputs.md, "Energy law").
 
 :class:`Diagnostics` compiles every form once (in ``__init__``); a call costs a
 handful of scalar assemblies, one ``allreduce`` and a few numpy vector
@@ -34,11 +34,12 @@ the body-force power as ``∫ ρ(φ) f``; its proof makes it ∫ ρ(φ) f · v.
 The source (α_F d/4)(|Ω| + ∫φ₀) comes from ½ ∫ α(φ)(tr B − d) with
 (d/2)∫α(φ) = (α_F d/4) ∫ (1+φ) and conservation of ∫φ. Here it is evaluated
 as (d/2) ∫ α(φ^{n+1/2}), which is that value at the current ∫φ (and at φ
-clipped to [−1, 1] when the material laws clip, SPEC §6.3).
+clipped to [−1, 1] when the material laws clip, ``clip_phi``).
 
 **The ½ G'(φ) tr B term of (m4)** is what cancels the exchange term
-−½ ∫ G'(φ) tr B D_t φ that comes out of d/dt ½∫G(φ) tr B. It is off by default
-(SPEC §6.2); then the law acquires the extra power (using (m3) and M∇m·n = 0)::
+−½ ∫ G'(φ) tr B D_t φ that comes out of d/dt ½∫G(φ) tr B. It is off by default,
+as in the paper's numerics (docs/theory/departures.md, "The ½ G′(φ) tr B term
+of (m4)"); then the law acquires the extra power (using (m3) and M∇m·n = 0)::
 
     trace_exchange_power = ½ ∫ G'(φ) tr B  D_t φ = −½ G' ∫ M(φ) ∇(tr B) · ∇m,
 
@@ -69,7 +70,7 @@ that vanish for ∇·v = 0:
   advection (continuum: their difference is (γ/ε)∫W ∇·v + (γε/2)∫|∇φ|² ∇·v);
 * ``elastic_divergence_power`` = ½ ∫ G(φ) tr B ∇·v (from ∫ G (v·∇) tr B; in the
   structure it is G_S times the rate of change of the structure volume, i.e.
-  the drift of ∫φ, SPEC §6.7, seen in the energy).
+  the drift of ∫φ seen in the energy).
 
 ``divergence_power`` is their sum, and ``energy_balance_residual_discrete`` =
 ``energy_balance_residual`` − Δt · ``divergence_power``. Measured (unit square,
@@ -117,7 +118,7 @@ Keys returned by :meth:`Diagnostics.__call__` (energies and geometry at level
 ``capillary_mismatch_power``          γε ∫ (∇φ⊗∇φ):∇v − ∫ m v·∇φ       (half step)
 ``elastic_divergence_power``          ½ ∫ G(φ) tr B ∇·v                (half step)
 ``divergence_power``                  the sum of the two above
-``phi_div_v``                         ∫ φ ∇·v, the source of the ∫φ drift (SPEC §6.7) (half step)
+``phi_div_v``                         ∫ φ ∇·v, the source of the ∫φ drift (half step)
 ``dissipation``                       viscous + ch + relaxation_dissipation
 ``energy_rate``                       body force + trace exchange − viscous − ch
                                       − relaxation_net

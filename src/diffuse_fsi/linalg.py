@@ -96,10 +96,10 @@ class LinearSolver:
         # A singular operator (v prescribed on all of ∂Ω: p up to a constant) is
         # solved in L²₀ by a Krylov method that projects out the null space,
         # preconditioned by an exact LU of the operator with one pressure row and
-        # column pinned. (MUMPS' null-pivot detection on the singular matrix was
-        # tried first: it returned a wrong solution, relative residual 1.5, in
-        # the manufactured Case 2 at h = 0.2.) The pressure mean is fixed by the
-        # caller afterwards (SPEC §6.5).
+        # column pinned. (MUMPS' null-pivot detection on the singular matrix
+        # returns a wrong solution: relative residual 1.5 in the manufactured
+        # Case 2 at h = 0.2.) The pressure mean is fixed by the caller afterwards
+        # (docs/theory/departures.md, "Mean-zero pressure").
         self.nullspace = None
         self.P = None
         self._pin: list[int] = []

@@ -1,4 +1,5 @@
-"""Material laws of the diffuse-interface model (SPEC §1, paper §2.2).
+"""Material laws of the diffuse-interface model (paper §2.2; docs/theory/model.md,
+"Material laws").
 
 All laws are linear interpolations in the phase field φ (φ = 1 fluid, φ = −1
 structure)::
@@ -8,16 +9,19 @@ structure)::
 
 Cahn–Hilliard has no maximum principle, so the discrete φ leaves [−1, 1]
 slightly. With the falling-ball viscosity ratio μ_S/μ_F = 4e5 an overshoot of
-φ gives a *negative* viscosity. SPEC §6.3: the coefficients are evaluated at φ
-clipped to [−1, 1] (switchable), so that no material coefficient changes sign.
+φ gives a *negative* viscosity. The coefficients are therefore evaluated at φ
+clipped to [−1, 1] (switchable), so that no material coefficient changes sign
+(docs/theory/departures.md, "Clipping of φ in the coefficients").
 
 ``fraction = "smoothstep"`` (an option, not the paper) replaces the fluid
 fraction (1+φ)/2 in μ, G and α by h(φ) = (2 + 3φ − φ³)/4, which has h' = 0 at
 φ = ±1. Same values at ±1 and 0, same sharp-interface limit; but a small
 deviation δ of φ from 1 in the fluid-side tail of the profile changes the
 structure fraction by 3δ²/4 instead of δ/2. With μ_S/μ_F = 4e5 the linear law
-makes μ > 2μ_F up to ≈ 9ε into the fluid (SPEC §7.4), and a tail wiggle of
-φ of 1e-3 changes μ there by a factor of 400; the smoothstep halo ends at ≈ 5ε.
+makes μ > 2μ_F up to ≈ 9ε into the fluid (the viscous halo: on the tanh profile
+μ − μ_F ≈ μ_S exp(−√2 d/ε) at a distance d from φ = 0), and a tail wiggle of
+φ of 1e-3 changes μ there by a factor of 400; the smoothstep halo ends at ≈ 5ε
+(docs/theory/departures.md, "Example 2: departures for the stiff ball").
 ρ stays linear in φ (the (M∇m·∇)v term of (m1) relies on it).
 
 ``elastic_cutoff = φ_c < 1`` (an option, not the paper) evaluates G at
@@ -77,9 +81,10 @@ def double_well_derivative_linearised(phi: Any, phi_lagged: Any) -> Any:
 class MaterialLaws:
     """ρ, μ, G, α as functions of φ, and the mobility M(φ).
 
-    Attributes are UFL constants (or floats). ``clip_phi`` selects the SPEC §6.3
-    clipping. ``mobility_kind`` is ``"constant"`` (M = M₀) or ``"degenerate"``
-    (M = M₀ (1 − φ²), evaluated at clipped φ so that M ≥ 0).
+    Attributes are UFL constants (or floats). ``clip_phi`` selects the clipping of
+    φ to [−1, 1] in the coefficients (module docstring). ``mobility_kind`` is
+    ``"constant"`` (M = M₀) or ``"degenerate"`` (M = M₀ (1 − φ²), evaluated at
+    clipped φ so that M ≥ 0).
     """
 
     rho_F: Any
@@ -119,7 +124,7 @@ class MaterialLaws:
         """Dynamic viscosity μ(φ) [poise]: linear in φ (the paper), or harmonic,
         1/μ = ((1+φ)/2)/μ_F + ((1−φ)/2)/μ_S. Both have the same sharp-interface
         limit; at a viscosity ratio of 4e5 the linear law leaves μ > μ_F up to
-        ≈ 9ε into the fluid (SPEC §7.4), the harmonic one does not."""
+        ≈ 9ε into the fluid (the viscous halo), the harmonic one does not."""
         if self.viscosity_interpolation == "harmonic":
             f = self._fluid(phi)
             return 1.0 / (f / self.mu_F + (1.0 - f) / self.mu_S)

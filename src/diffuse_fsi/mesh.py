@@ -1,7 +1,7 @@
 """Meshes of boxes, wall tags and refinement around the diffuse interface.
 
 The diffuse interface has width ~ε, and the model error decreases with ε only
-if the mesh resolves it (SPEC §7.4–7.5): a uniform mesh fine enough for the
+if the mesh resolves it (docs/theory/remeshing.md): a uniform mesh fine enough for the
 paper's ε = 2.5e−3 is far too expensive, so meshes are refined *locally*,
 around the zero level set of a signed distance (:func:`refine_band`) or over
 axis-aligned boxes such as the path of a falling body (:func:`refine_boxes`).

@@ -1,4 +1,5 @@
-"""Example 1 of the paper (§5.1): convergence by manufactured solutions (SPEC §3).
+"""Example 1 of the paper (§5.1): convergence by manufactured solutions
+(docs/validation/example1.md).
 
 The exact fields are written once, as UFL expressions of x and t; the forcing of
 (m1), (m3)–(m4) and (m5) is the residual of the *same* weak forms the solver
@@ -54,7 +55,8 @@ EXACT = ExactSolution(v=v_ref, p=p_ref, phi=phi_ref, B=B_ref)
 
 @dataclass(frozen=True)
 class MMSCase:
-    """A manufactured-solution case: the paper's Table 1 (SPEC §3)."""
+    """A manufactured-solution case: the paper's Table 1 (docs/validation/example1.md,
+    "Set-up")."""
 
     name: str
     description: str

@@ -1,5 +1,6 @@
-"""A monolithic baseline (issue 4): the same discretisation, the half step solved as
-one coupled nonlinear system by Newton's method (PETSc SNES, MUMPS).
+"""A monolithic baseline: the same discretisation, the half step solved as one
+coupled nonlinear system by Newton's method (PETSc SNES, MUMPS); measured against
+the partitioned scheme in docs/theory/scheme.md, "Monolithic baseline".
 
 The partitioned scheme's fixed point is the solution of the half-step system in
 which every lagged quantity (v_κ in the transport terms and in the convection,

@@ -1,7 +1,7 @@
 """Typed, frozen parameter sets of the model and of Algorithm 1.
 
 Every value is checked on construction, so that bad input fails with a message
-naming the parameter *before* any compute (DEVELOPERS.md, "Bad input").
+naming the parameter *before* any compute (docs/cases.md).
 """
 
 from __future__ import annotations
@@ -40,11 +40,12 @@ def _check_pos(obj: Any, *names: str) -> None:
 
 @dataclass(frozen=True)
 class Physics:
-    """Material and model parameters (SPEC §1). Units as the case chooses (the
+    """Material and model parameters (docs/theory/model.md). Units as the case chooses (the
     paper's Example 2 is CGS: g/cm³, poise, dyne/cm², cm/s²).
 
-    ``trace_term`` switches on the ½ G'(φ) tr B term of (m4) (SPEC §6.2, off by
-    default); ``clip_phi`` the coefficient clipping of SPEC §6.3 (on by default).
+    ``trace_term`` switches on the ½ G'(φ) tr B term of (m4) (off by default, as
+    in the paper's numerics); ``clip_phi`` evaluates the coefficients at φ clipped
+    to [−1, 1] (on by default). Both: docs/theory/departures.md.
     """
 
     rho_F: float = 1.0
@@ -118,7 +119,7 @@ class Physics:
 
 @dataclass(frozen=True)
 class Discretisation:
-    """Polynomial degrees (SPEC §2 default: P2–P1 Taylor–Hood, P2 φ and m, P1 B)."""
+    """Polynomial degrees (default: P2–P1 Taylor–Hood, P2 φ and m, P1 B)."""
 
     degree_v: int = 2
     degree_p: int = 1
@@ -146,18 +147,18 @@ class Discretisation:
 
 @dataclass(frozen=True)
 class Stabilisation:
-    """Consistent stabilisation terms (SPEC §7.2; issue 5). Each vanishes on the
+    """Consistent stabilisation terms (docs/theory/stabilisation.md). Each vanishes on the
     exact solution, so Example 1 keeps its order; all are off (0) by default.
 
     ``supg_B``: streamline upwinding of the transport of B (m5), test function
     A + τ_B (v_κ·∇)A applied to the strong residual, with (``supg_B_tau``)
     "transient": τ_B = c ((2/(Δt/2))² + (2|v_κ|/h)²)^(−1/2) (default), or
-    "streamline": τ_B = c h / (2|v_κ|) (SPEC §7.2; at rest, where v_κ has no
+    "streamline": τ_B = c h / (2|v_κ|) (at rest, where v_κ has no
     direction, this O(h) weight of the time derivative makes the first steps diverge).
     ``supg_ns``: streamline upwinding of the momentum equation (m1), test function
     z + τ_M (v_κ·∇)z on the strong momentum residual, with the standard
     τ_M = c (4/Δt² + (2|v_κ|/h)² + 9 (4ν/h²)²)^(−1/2), ν = μ(φ)/ρ(φ). No PSPG
-    (it spoils the weak divergence constraint of Taylor–Hood, SPEC §7.2).
+    (it spoils the weak divergence constraint of Taylor–Hood).
     ``supg_ns_tau = "steady"`` drops the 4/Δt² term: the transient τ_M vanishes as
     Δt is cut, so step cuts remove the stabilisation where it is needed.
     ``grad_div``: C ρ(φ) h |v_κ| (∇·v, ∇·z), which penalises the divergence
@@ -166,7 +167,7 @@ class Stabilisation:
     (m1), the linearisation of the elastic stress G B_{κ+1}(v) in v through the
     upper-convected term of (m5). It vanishes at the fixed point (v = v_κ), so it
     changes the sub-iterations, not the solution: the explicit elastic coupling
-    that limits their contraction (factor ≈ G (Δt/2)/μ, SPEC §7.3) becomes implicit.
+    that limits their contraction (factor ≈ G (Δt/2)/μ) becomes implicit.
     h is the cell diameter. The terms are integrated with ``quadrature_degree``
     (0: 2·degree_v for Navier–Stokes, degree_B + degree_v for B); their
     coefficients are not polynomials and UFL's degree estimate makes assembly
@@ -184,7 +185,9 @@ class Stabilisation:
     z = α(φ)(Δt/2)/G(φ), which tends to −1 where G(φ) → 0: on the fluid side of the
     interface (G_F = 0) any B − I flips sign every step without decaying, B loses
     positive definiteness, and G(φ)(B − I) in the interface tail drives spurious
-    velocities (the Example 2 breakdown before contact, SPEC §7.2). "damped" uses
+    velocities (a mechanism of the Example 2 Case 1 breakdown before contact with
+    the paper's laws; docs/theory/departures.md, "Example 2: departures for the
+    stiff ball"). "damped" uses
     B^{n+1} = B^{n+1/2} + w (B^{n+1/2} − Bⁿ), w = (1 + z)/(1 + z + z²), nodally:
     amplification 1/((1 + z)(1 + z + z²)) ∈ (0, 1], = e^{−2z} + O(z³) (second
     order), L-stable (→ 0 in the fluid), w = 1 where α = 0 (the solid: unchanged).
@@ -229,7 +232,7 @@ SUBPROBLEMS: tuple[str, ...] = ("cahn_hilliard", "elastic_tensor", "navier_stoke
 
 @dataclass(frozen=True)
 class SubIterationControl:
-    """The stopping rule of the sub-iteration loop (SPEC §2, §6.6).
+    """The stopping rule of the sub-iteration loop (docs/theory/scheme.md, "Stopping rule").
 
     The loop stops when the relative L² increments of v, φ and B all fall below
     ``tol``. It *stalls* when the increments stop decreasing at a level no larger

@@ -99,7 +99,8 @@ class InitialData:
 
 
 class FSIProblem:
-    """Algorithm 1's sub-problems on a fixed mesh (SPEC §1–2)."""
+    """Algorithm 1's sub-problems on a fixed mesh (docs/theory/scheme.md,
+    docs/theory/weak-forms.md)."""
 
     field_names = ("v", "phi", "B")
 
@@ -285,7 +286,7 @@ class FSIProblem:
             B_new = ufl.Identity(self.dim)
 
         exact = self._exact_fields() if self.exact is not None else None
-        # stabilisation (SPEC §7.2): cell size and the regularised lagged speed
+        # stabilisation (docs/theory/stabilisation.md): cell size and the regularised lagged speed
         stab = self.stabilisation
         h = ufl.CellDiameter(self.mesh)
         speed = ufl.sqrt(ufl.dot(v_k, v_k) + 1e-24)
@@ -613,7 +614,7 @@ class FSIProblem:
             levels["new"].x.array[:] = prev
 
     def substeps(self) -> list[tuple[str, Callable[[], None]]]:
-        """The sweep CH → B → NS (SPEC §2)."""
+        """The sweep CH → B → NS of Algorithm 1."""
         steps: list[tuple[str, Callable[[], None]]] = [("cahn_hilliard", self.solve_cahn_hilliard)]
         if self.B_solver is not None:
             steps.append(("elastic_tensor", self.solve_elastic_tensor))
@@ -754,7 +755,8 @@ class FSIProblem:
         return half + np.repeat(w, bs) * (half - old)
 
     def correct_mass(self, key: str = "n") -> float:
-        """Restore ∫φⁿ to its initial value (SPEC §6.7): φⁿ += c·w with the
+        """Restore ∫φⁿ to its initial value (docs/theory/departures.md, "Mass of φ
+        and the mass correction"): φⁿ += c·w with the
         interface-localised weight w = (1 − φⁿ²)₊ (interpolated nodally, zero in the
         pure phases and on φ = ±1 Dirichlet walls) and c = (∫φ⁰ − ∫φⁿ) / ∫w.
         Returns c. The source is the ∫φ ∇·v defect of the weakly

@@ -1,5 +1,6 @@
-"""A mesh that follows the interface (issue 5): rebuild the mesh refined in a band
-around φ = 0, carry every time level the scheme needs to it, keep ∫φ exact.
+"""A mesh that follows the interface: rebuild the mesh refined in a band around
+φ = 0, carry every time level the scheme needs to it, keep ∫φ exact
+(docs/theory/remeshing.md).
 
 The new mesh is always a refinement of the case's *base* mesh (the structured
 mesh of ``[domain]`` plus any ``mesh.boxes``), refined by
@@ -15,7 +16,8 @@ count); checkpoints store the points, so a restart rebuilds the same mesh.
 
 Transfer (:func:`transfer`): levels n and n−1 of (φ, m), B and (v, p) are
 interpolated node-wise onto the new spaces (``Function.interpolate_nonmatching``,
-parallel), then the mass correction of SPEC §6.7 restores ∫φ on both levels.
+parallel), then the mass correction (:meth:`FSIProblem.correct_mass`) restores
+∫φ on both levels.
 """
 
 from __future__ import annotations

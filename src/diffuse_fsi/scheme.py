@@ -5,7 +5,7 @@ implements :class:`CoupledProblem` (the FEM problem, or a cheap fake in the unit
 tests). Time stepping is a generator yielding :class:`StepInfo`; writers,
 diagnostics, progress bars and tests are its consumers.
 
-Per step (SPEC §2)::
+Per step (docs/theory/scheme.md)::
 
     prepare_step(tⁿ, Δt)          # Δt/2, data at t^{n+1/2}
     predict()                     # z_(0) = 3/2 zⁿ − 1/2 z^{n−1}

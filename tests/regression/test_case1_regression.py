@@ -2,7 +2,7 @@
 and Anderson or Aitken on): 20 steps on a coarse mesh, values stored at commit time.
 
 The run is far from the paper's resolution (ε = 0.07, h = 1/16: the viscous halo
-of μ(φ) holds the ball nearly still, SPEC §7.4); it guards the discretisation, the
+of μ(φ), μ > 2μ_F up to ≈ 9ε into the fluid, holds the ball nearly still); it guards the discretisation, the
 coupling loop and the diagnostics against unintended change, not the physics.
 """
 

@@ -205,7 +205,7 @@ def test_falling_ball_energy_balance(falling_ball):
         assert dE > 0.0  # gravity does more work than is dissipated
         # continuum law: measured residual / ΔE = −8.3, −5.7, −3.4, −2.2, −1.5 %,
         # almost all of it the ∇·v ≠ 0 terms (elastic_divergence_power: the ball's
-        # volume shrinks as ∫φ drifts, SPEC §6.7, which costs G_S · Δvol)
+        # volume shrinks as ∫φ drifts through ∫φ ∇·v, which costs G_S · Δvol)
         assert abs(o["energy_balance_residual"]) < 0.15 * abs(dE)
         # with them: measured |residual| / ΔE ≤ 9.3e-4 (grows from 1.6e-5 at step 1;
         # per-step residual halves with Δt at fixed t, so it is not a time error)

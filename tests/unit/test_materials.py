@@ -1,5 +1,6 @@
-"""Material laws (SPEC §1, §6.3): the paper's linear phase fraction and the
-smoothstep option; values, clipping and the fluid-side tail."""
+"""Material laws (docs/theory/model.md, "Material laws"): the paper's linear phase
+fraction and the smoothstep option; values, clipping of φ to [−1, 1] in the
+coefficients and the fluid-side tail."""
 
 from __future__ import annotations
 
@@ -39,7 +40,8 @@ def test_pure_phases_and_midpoint(fraction, phi, mu, G, alpha):
 
 @pytest.mark.parametrize("fraction", ["linear", "smoothstep"])
 def test_clipping_keeps_coefficients_in_range(fraction):
-    """φ = ±1.05 (Cahn–Hilliard overshoot) gives the pure-phase values (SPEC §6.3)."""
+    """φ = ±1.05 (Cahn–Hilliard overshoot) gives the pure-phase values: the
+    coefficients are evaluated at φ clipped to [−1, 1]."""
     m = laws(fraction)
     assert value(m.mu(fem.Constant(MSH, 1.05))) == pytest.approx(5e-4, rel=1e-12)
     assert value(m.G(fem.Constant(MSH, -1.05))) == pytest.approx(5e5, rel=1e-12)

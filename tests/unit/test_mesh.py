@@ -19,7 +19,7 @@ from dolfinx.mesh import entities_to_geometry
 from diffuse_fsi import mesh as M
 
 COMM = MPI.COMM_SELF
-BALL = M.ball_distance((0.5, 0.7), 0.2)  # the ball of Example 2 (SPEC §4)
+BALL = M.ball_distance((0.5, 0.7), 0.2)  # the ball of Example 2 (docs/validation/example2.md)
 
 
 def _midpoints(msh) -> np.ndarray:

@@ -198,7 +198,7 @@ def test_control_rejects_stall_window_below_two(value):
 
 def test_control_defaults_and_valid_values():
     c = SubIterationControl()
-    assert (c.tol, c.max_iter, c.cut_steps) == (1e-8, 50, False)  # SPEC §2 defaults
+    assert (c.tol, c.max_iter, c.cut_steps) == (1e-8, 50, False)  # the documented defaults (docs/cases.md)
     SubIterationControl(tol=1e-14, max_iter=1, stall_tol=0.0, stall_window=2, cut_steps=True, max_cuts=0)
     assert math.isfinite(SubIterationControl(divergence_limit=1e300).divergence_limit)
 

@@ -331,8 +331,9 @@ def test_cahn_hilliard_conserves_mass_without_flow():
 
 def test_mass_balance_with_flow_is_the_flux_of_v():
     """The full sweep (capillary stress drives a flow, v ≠ 0): testing (m3) with
-    κ = 1 gives ∫φ^{n+1} − ∫φ^n = −Δt ∫ v_κ·∇φ^{n+1/2} exactly (SPEC §6.7: the only
-    source of mass drift is ∫φ ∇·v, not zero for Taylor–Hood). Checked per step to
+    κ = 1 gives ∫φ^{n+1} − ∫φ^n = −Δt ∫ v_κ·∇φ^{n+1/2} exactly (the only source
+    of mass drift is ∫φ ∇·v, not zero for Taylor–Hood; docs/theory/departures.md,
+    "Mass of φ and the mass correction"). Checked per step to
     round-off; the drift itself is not round-off."""
     msh = dmesh.create_unit_square(COMM, 8, 8)
     problem = FSIProblem(
@@ -550,7 +551,7 @@ def run_translation(clip_phi: bool):
 def test_uniform_translation_of_a_dense_body_is_exact():
     """Without coefficient clipping v ≡ U and p ≡ 0 to round-off (measured 9.9e-14
     and 3.8e-13) while the body moves by U t = (0.2, 0.1). With the default
-    clipping of SPEC §6.3, φ overshoots 1 (P2 transport of an under-resolved
+    clipping of φ to [−1, 1] in the coefficients, φ overshoots 1 (P2 transport of an under-resolved
     profile, h > ε), ρ(clip φ) is not linear in φ there and uniform translation
     is lost at the level of the overshoot (measured 1.2e-3, p 6.5e-4)."""
     exact = run_translation(clip_phi=False)

@@ -3,8 +3,8 @@ all three sub-problems from the same dimension-independent forms.
 
 Checks: every step converges; the discrete (m3) balance
 ∫φ^{n+1} − ∫φ^n = −Δt ∫ v_κ·∇φ^{n+1/2} holds to round-off (the only non-conserved
-part of ∫φ is the ∫φ ∇·v term of the weakly divergence-free Taylor–Hood velocity,
-SPEC §6.7), the drift itself is small, the sphere starts to fall, B stays symmetric.
+part of ∫φ is the ∫φ ∇·v term of the weakly divergence-free Taylor–Hood
+velocity), the drift itself is small, the sphere starts to fall, B stays symmetric.
 """
 
 from __future__ import annotations

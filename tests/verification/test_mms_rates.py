@@ -1,4 +1,5 @@
-"""Example 1 (SPEC §3): observed rates on cheap levels, and the same study under MPI.
+"""Example 1 (docs/validation/example1.md): observed rates on cheap levels, and the
+same study under MPI.
 
 The full study (levels 0–3, both cases) runs from the CLI:
 ``diffuse-fsi convergence mms-case1`` / ``mms-case2``.
@@ -81,7 +82,7 @@ def test_mpi_matches_serial(serial_results, mpi_runner):
             assert r_par["subiterations_mean"] == pytest.approx(r_ser.subiterations_mean, abs=0.5)
 
 
-# --- the same study with every stabilisation on (issue 5: consistency) ------------
+# --- the same study with every stabilisation on (consistent: the rates stay) -----
 from dataclasses import replace  # noqa: E402
 
 from diffuse_fsi.parameters import Stabilisation, SubIterationControl  # noqa: E402

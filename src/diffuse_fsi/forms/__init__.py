@@ -2,8 +2,9 @@
 
 Each module exposes a pure function returning a UFL residual form that is
 *linear in the unknown* of its sub-problem. The same function is evaluated on
-the exact solution to build manufactured forcing (SPEC §3), so a term cannot
-drift between solver and verification.
+the exact solution to build the manufactured forcing of Example 1
+(docs/validation/example1.md), so a term cannot drift between solver and
+verification.
 """
 
 from diffuse_fsi.forms.cahn_hilliard import cahn_hilliard_residual

@@ -11,18 +11,19 @@ Find (φ, m) in P_k × P_k such that for all (ψ, κ)::
 
 with D_t φ = φ_t + v_κ·∇φ, the time derivative φ_t given by the caller (in the
 half step (φ − φⁿ)/(Δt/2)), W'_lin(φ_κ, φ) = φ φ_κ² − φ, and the bracket the
-optional trace term (SPEC §6.2, off by default).
+optional trace term (off by default, as in the paper's numerics;
+docs/theory/departures.md, "The ½ G′(φ) tr B term of (m4)").
 
-Streamline stabilisation of (m3) (optional, issue 5): the strong residual
+Streamline stabilisation of (m3) (optional; docs/theory/stabilisation.md): the strong residual
 R(φ, m) = φ_t + v_κ·∇φ − ∇·(M(φ_κ)∇m) − f_φ is also tested with τ_φ (v_κ·∇)κ.
 It vanishes on the exact solution (consistent), and a constant κ does not see it,
 so the discrete mass balance of (m3) is unchanged. At the falling-ball Péclet
 number (|v| h / (M γ/ε) ≈ 100) Galerkin advection of the tanh profile leaves
 over- and undershoots of φ ahead of and behind the body.
 
-SPEC §6.7: because (m3) is tested in the m-space and (m4) in the φ-space, a
-Dirichlet condition on φ (no-wetting, φ = 1) replaces rows of (m4) and leaves
-the mass balance of (m3) intact.
+Because (m3) is tested in the m-space and (m4) in the φ-space, a Dirichlet
+condition on φ (no-wetting, φ = 1) replaces rows of (m4) and leaves the mass
+balance of (m3) intact (docs/theory/departures.md, "Test spaces of (m3) and (m4)").
 """
 
 from __future__ import annotations

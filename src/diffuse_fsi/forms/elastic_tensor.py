@@ -10,7 +10,7 @@ Find B (symmetric d×d, P1 per component) such that for all symmetric A::
 with φ = φ_{κ+1} (the fresh Cahn–Hilliard iterate), B_t given by the caller
 (in the half step (B − Bⁿ)/(Δt/2)), and (∇v)_ij = ∂v_i/∂x_j.
 
-Streamline stabilisation (optional, SPEC §7.2): the strong residual
+Streamline stabilisation (optional; docs/theory/stabilisation.md): the strong residual
 R(B) = G [B_t + (v·∇)B − (∇v)B − B(∇v)ᵀ] + α (B − I) − δ_stab ΔB − f_B is also
 tested with τ_B (w·∇)A, w the lagged velocity. It vanishes on the exact solution
 (pass f_B as ``source`` for manufactured solutions), so the method stays consistent.
@@ -22,8 +22,9 @@ element integrals, which dominate its α (B − I) by G/(α Δt/2) ~ 1e4: B leav
 the fluid, oscillates and loses positive definiteness. The vertex rule (the
 trapezoidal rule, second order for P1) makes those terms nodal.
 
-SPEC §6.1: the paper writes "+ δ_stab ΔB" on the left, which taken literally is
-anti-diffusion; the intended, diffusive, term is + δ_stab (∇B, ∇A). B has natural
+The paper writes "+ δ_stab ΔB" on the left, which taken literally is
+anti-diffusion; the intended, diffusive, term is + δ_stab (∇B, ∇A)
+(docs/theory/departures.md, "Sign of the B stabilisation"). B has natural
 (homogeneous Neumann) boundary conditions.
 """
 

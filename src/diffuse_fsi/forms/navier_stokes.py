@@ -15,7 +15,7 @@ v_κ is lagged), (ρv)_t given by the caller (in the half step
 boundary terms vanish where z = 0. The continuity equation is tested with −q so
 that the saddle-point matrix is symmetric in its pressure blocks.
 
-Optional consistent stabilisation (SPEC §7.2, issue 5):
+Optional consistent stabilisation (docs/theory/stabilisation.md):
 
 - SUPG: the strong momentum residual R_M(v, p) (:func:`momentum_strong_residual`,
   minus the strong forcing for manufactured solutions) tested with τ_M (w·∇)z;
