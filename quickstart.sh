@@ -31,7 +31,8 @@ setup() {
         "$py" -m venv .venv
         .venv/bin/python -m pip install -q --upgrade pip
     fi
-    if ! .venv/bin/python -c 'import diffuse_fsi, pytest' 2>/dev/null; then
+    # (re)install when the package or a test dependency is missing (mkdocs: the docs test)
+    if ! .venv/bin/python -c 'import diffuse_fsi, pytest, mkdocs, material, mkdocstrings_handlers.python' 2>/dev/null; then
         .venv/bin/python -m pip install -q -e '.[test]'
     fi
 }

@@ -45,10 +45,22 @@ def _parse_levels(text: str) -> list[int]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="diffuse-fsi", description="Diffuse-interface fluid-structure interaction.")
+    from diffuse_fsi import __version__
+
+    parser = _Parser(prog="diffuse-fsi", description=(
+        "Fully Eulerian diffuse-interface fluid-structure interaction (Navier-Stokes + Cahn-Hilliard + "
+        "transport of the left Cauchy-Green tensor) on DOLFINx. Bad input gives one line on stderr and "
+        "exit status 2 before anything is computed; a failed run exits with 1."))  # fmt: skip
+    parser.add_argument("--version", action="version", version=f"diffuse-fsi {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
-    sub.add_parser("cases", help="list the built-in cases")
-    conv = sub.add_parser("convergence", help="manufactured-solution convergence study (paper Example 1)")
+    sub.add_parser("cases", help="list the built-in cases", description=(
+        "List the built-in cases with a one-line description, the command that runs them, their file "
+        "(copy it to start a case of your own) and their presets. Writes nothing."))  # fmt: skip
+    conv = sub.add_parser("convergence", help="manufactured-solution convergence study (paper Example 1)",
+                          description=(
+        "Run the manufactured-solution study of the paper's Example 1 on the given levels and write "
+        "OUT/convergence.json (errors and rates), convergence.png, norms.csv and norms.png "
+        "(default OUT: results/CASE; an existing study is replaced only with --overwrite)."))  # fmt: skip
     conv.add_argument("case", help="a built-in manufactured case: mms-case1 or mms-case2")
     conv.add_argument("--levels", default="0,1,2,3", help="comma-separated refinement levels (default 0,1,2,3)")
     conv.add_argument("--out", default=None, help="output directory (default results/CASE)")
@@ -56,7 +68,11 @@ def build_parser() -> argparse.ArgumentParser:
                       help="override stabilisation.*, subiterations.* or physics.* (e.g. stabilisation.supg_B=1), repeatable")  # fmt: skip
     conv.add_argument("--quiet", action="store_true", help="no progress bar")
     conv.add_argument("--overwrite", action="store_true", help="replace the results OUT holds")
-    run = sub.add_parser("run", help="run a case (a built-in name or a .toml file)")
+    run = sub.add_parser("run", help="run a case (a built-in name or a .toml file)", description=(
+        "Run a case and write, into OUT (default results/NAME): case.toml (the resolved case), "
+        "timeseries.csv (one row per step), fields/*.bp (VTX for ParaView), snapshots/, figures/*.png, "
+        "checkpoint/ (restart with --restart OUT), cuts.log, remesh.csv, timings.json. A directory that "
+        "holds a run is refused unless --restart or --overwrite. Under mpiexec -n K on K ranks."))  # fmt: skip
     run.add_argument("case", nargs="?", help="built-in case name or path to a case .toml")
     run.add_argument("--out", default=None, help="output directory (default results/NAME)")
     run.add_argument("--preset", default=None, help="a preset of the case file, e.g. quick")
@@ -67,7 +83,12 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--overwrite", action="store_true",
                      help="replace the run the output directory holds (its results are deleted)")  # fmt: skip
     run.add_argument("--quiet", action="store_true", help="no progress bar")
-    st = sub.add_parser("study", help="run a case over a list of eps and tabulate contact time, rebound, ...")
+    st = sub.add_parser("study", help="run a case over a list of eps and tabulate contact time, rebound, ...",
+                        description=(
+        "Run a case once per interface width eps into OUT/eps_<eps>/ (a run directory each) and write "
+        "OUT/study.csv, study.json (contact time, reversal, smallest gap, rebound, final position, drift of "
+        "int(phi)) and study.png. An existing study is continued with --continue or replaced with "
+        "--overwrite."))  # fmt: skip
     st.add_argument("case", help="built-in case name or path to a case .toml")
     st.add_argument("--eps", required=True, help="comma-separated interface widths, e.g. 0.02,0.01,0.005")
     st.add_argument("--scale", action="append", default=[], metavar="KEY=C",
@@ -80,10 +101,12 @@ def build_parser() -> argparse.ArgumentParser:
                     help="continue the study OUT holds: reuse its finished runs, restart the interrupted ones")  # fmt: skip
     st.add_argument("--overwrite", action="store_true", help="replace the study OUT holds (its results are deleted)")
     st.add_argument("--quiet", action="store_true")
-    tab = sub.add_parser("tabulate", help="the eps-study table and plot from existing run directories")
+    tab = sub.add_parser("tabulate", help="the eps-study table and plot from existing run directories",
+                         description="Write OUT/study.csv, study.json and study.png from existing run directories.")
     tab.add_argument("dirs", nargs="+", metavar="DIR")
     tab.add_argument("--out", required=True, help="where study.csv, study.json, study.png go")
-    plot = sub.add_parser("plot", help="rebuild the figures of a run directory from its files")
+    plot = sub.add_parser("plot", help="rebuild the figures of a run directory from its files", description=(
+        "Rebuild DIR/figures/*.png (time series, phi snapshots, streamlines) from DIR's files alone."))
     plot.add_argument("dir")
     return parser
 

@@ -165,6 +165,12 @@ class Solvers:
 
 @dataclass(frozen=True)
 class Case:
+    """A whole case, one field per TOML table (``[case]``, ``[domain]``, ``[mesh]``,
+    ``[[bodies]]``, ``[initial]``, ``[physics]``, ``[boundary.WALL]``, ``[time]``,
+    ``[subiterations]``, ``[discretisation]``, ``[numerics]``, ``[stabilisation]``,
+    ``[output]``, ``[solvers.*]``, ``[presets.NAME]``); see docs/cases.md. Frozen:
+    derive a variant with ``dataclasses.replace`` or ``load_case(..., overrides)``."""
+
     case: CaseInfo = field(default_factory=CaseInfo)
     domain: Domain = field(default_factory=Domain)
     mesh: MeshRefinement = field(default_factory=MeshRefinement)

@@ -59,6 +59,10 @@ FIELD_GROUPS = {
 
 @dataclass
 class RunSummary:
+    """What :func:`run` returns: the steps of this segment, the final time, its wall
+    time, whether it stopped early (STOP file, SIGINT, ``end_time``), the mean
+    sub-iteration count and the relative drift of ∫φ."""
+
     steps: int
     t: float
     wall_s: float
