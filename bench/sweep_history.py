@@ -4,7 +4,7 @@ the sub-iteration control (the contact-step measurements of docs/performance.md)
     .venv/bin/python bench/sweep_history.py RUN_DIR base acceleration=aitken \\
         acceleration=anderson,refresh_ratio=0.0 acceleration=none,operators=current
     .venv/bin/python bench/sweep_history.py RUN_DIR base --dt-scale 0.5
-    .venv/bin/python bench/sweep_history.py RUN_DIR base --set stabilisation.elastic_jacobian=1.0
+    .venv/bin/python bench/sweep_history.py RUN_DIR base --set stabilisation.supg_phi=1.0
     .venv/bin/python bench/sweep_history.py RUN_DIR held=true \
         held=true,exact_subproblems=elastic_tensor+navier_stokes held=true,exact_subproblems=navier_stokes
 
@@ -30,8 +30,8 @@ from mpi4py import MPI
 
 from diffuse_fsi.cases import build_problem
 from diffuse_fsi.config import load_case
+from diffuse_fsi.drivers.run import controller_from
 from diffuse_fsi.io.checkpoint import CheckpointSet, CheckpointStore
-from diffuse_fsi.runner import controller_from
 from diffuse_fsi.scheme import fixed_point
 
 

@@ -177,7 +177,6 @@ def build_problem(case: Case, comm: MPI.Comm = MPI.COMM_WORLD, msh: Any = None, 
         timer=timer,
         stabilisation=case.stabilisation,
         frozen_operators=case.subiterations.operators == "frozen",
-        refresh_every=case.subiterations.refresh_every,
     )
     problem.increment_floor = case.subiterations.increment_floor
     return problem

@@ -24,14 +24,6 @@ makes μ > 2μ_F up to ≈ 9ε into the fluid (the viscous halo: on the tanh pro
 (docs/theory/departures.md, "Example 2: departures for the stiff ball").
 ρ stays linear in φ (the (M∇m·∇)v term of (m1) relies on it).
 
-``elastic_cutoff = φ_c < 1`` (an option, not the paper) evaluates G at
-ψ = −1 + 2(φ + 1)/(φ_c + 1) (clipped), so that G = G_F wherever φ ≥ φ_c. With the
-paper's law the fluid-side tail of the profile is an Oldroyd-B fluid of relaxation
-time λ = G(φ)/α(φ), and where it is sheared hard (the fluid squeezed out of the gap
-at contact, strain rates ~1e4 s⁻¹) λ|∇v| ≫ 1 and B grows without bound. The
-cut-off moves the elastic region into the structure side of the interface by
-O(ε); the sharp-interface limit is the same.
-
 The functions here take and return UFL expressions; the parameters are UFL
 constants (``dolfinx.fem.Constant``) so that the compiled kernels do not depend
 on their values and are reused across cases and refinement levels.
@@ -97,9 +89,7 @@ class MaterialLaws:
     mobility: Any
     mobility_kind: str = "constant"
     clip_phi: bool = True
-    viscosity_interpolation: str = "linear"
     fraction: str = "linear"
-    elastic_cutoff: float = 1.0
 
     def _phi(self, phi: Any) -> Any:
         return clip(phi) if self.clip_phi else phi
@@ -121,20 +111,11 @@ class MaterialLaws:
         return self.rho_F * fluid_fraction(p) + self.rho_S * solid_fraction(p)
 
     def mu(self, phi: Any) -> Any:
-        """Dynamic viscosity μ(φ) [poise]: linear in φ (the paper), or harmonic,
-        1/μ = ((1+φ)/2)/μ_F + ((1−φ)/2)/μ_S. Both have the same sharp-interface
-        limit; at a viscosity ratio of 4e5 the linear law leaves μ > μ_F up to
-        ≈ 9ε into the fluid (the viscous halo), the harmonic one does not."""
-        if self.viscosity_interpolation == "harmonic":
-            f = self._fluid(phi)
-            return 1.0 / (f / self.mu_F + (1.0 - f) / self.mu_S)
+        """Dynamic viscosity μ(φ) [poise], interpolated by the fluid fraction."""
         return self._interp(phi, self.mu_F, self.mu_S)
 
     def G(self, phi: Any) -> Any:
-        """Shear modulus G(φ) [dyne/cm²] (at the rescaled ψ with an elastic cut-off)."""
-        if self.elastic_cutoff < 1.0:
-            c = self.elastic_cutoff
-            phi = -1.0 + 2.0 * (self._phi(phi) + 1.0) / (c + 1.0)
+        """Shear modulus G(φ) [dyne/cm²], interpolated by the fluid fraction."""
         return self._interp(phi, self.G_F, self.G_S)
 
     def dG_dphi(self) -> Any:

@@ -182,7 +182,6 @@ def build_problem(
         timer=timer,
         stabilisation=case.stabilisation,
         frozen_operators=case.control.operators == "frozen",
-        refresh_every=case.control.refresh_every,
     )
     problem.set_initial_exact(0.0)
     return problem, dt

@@ -63,32 +63,17 @@ class Physics:
     body_force: tuple[float, ...] = (0.0, 0.0)
     trace_term: bool = False
     clip_phi: bool = True
-    #: "linear" (the paper) or "harmonic" μ(φ); see MaterialLaws.mu
-    viscosity_interpolation: str = "linear"
     #: phase fraction in μ, G, α: "linear" (1+φ)/2 (the paper) or "smoothstep"
     #: (2 + 3φ − φ³)/4 (flat at φ = ±1); see MaterialLaws. ρ stays linear.
     fraction: str = "linear"
-    #: φ_c in (−1, 1]: G(φ) uses the fraction of ψ = −1 + 2(φ+1)/(φ_c+1), so G = G_F
-    #: wherever φ ≥ φ_c (1: the paper); see MaterialLaws.G
-    elastic_cutoff: float = 1.0
 
     def __post_init__(self) -> None:
         _check_finite(self)
-        if not -1.0 < self.elastic_cutoff <= 1.0:
-            raise ParameterError(f"elastic_cutoff must be in (-1, 1], got {self.elastic_cutoff!r}")
         if self.fraction not in ("linear", "smoothstep"):
             raise ParameterError(f"fraction must be 'linear' or 'smoothstep', got {self.fraction!r}")
-        if self.trace_term and (self.fraction != "linear" or self.elastic_cutoff < 1.0):
+        if self.trace_term and self.fraction != "linear":
             # MaterialLaws.dG_dphi is the constant G' of the linear law
-            raise ParameterError(
-                "trace_term (½ G'(φ) tr B) is implemented for fraction = 'linear' and elastic_cutoff = 1 only"
-            )
-        if self.viscosity_interpolation not in ("linear", "harmonic"):
-            raise ParameterError(
-                f"viscosity_interpolation must be 'linear' or 'harmonic', got {self.viscosity_interpolation!r}"
-            )
-        if self.viscosity_interpolation == "harmonic" and not (self.mu_F > 0 and self.mu_S > 0):
-            raise ParameterError("viscosity_interpolation = 'harmonic' needs mu_F > 0 and mu_S > 0")
+            raise ParameterError("trace_term (½ G'(φ) tr B) is implemented for fraction = 'linear' only")
         _check_pos(self, "rho_F", "rho_S", "eps")
         _check_nonneg(self, "mu_F", "mu_S", "G_F", "G_S", "alpha_F", "gamma", "mobility", "delta_stab")
         if self.mobility_kind not in ("constant", "degenerate"):
@@ -151,34 +136,21 @@ class Stabilisation:
     exact solution, so Example 1 keeps its order; all are off (0) by default.
 
     ``supg_B``: streamline upwinding of the transport of B (m5), test function
-    A + τ_B (v_κ·∇)A applied to the strong residual, with (``supg_B_tau``)
-    "transient": τ_B = c ((2/(Δt/2))² + (2|v_κ|/h)²)^(−1/2) (default), or
-    "streamline": τ_B = c h / (2|v_κ|) (at rest, where v_κ has no
-    direction, this O(h) weight of the time derivative makes the first steps diverge).
+    A + τ_B (v_κ·∇)A applied to the strong residual, with
+    τ_B = c ((2/(Δt/2))² + (2|v_κ|/h)²)^(−1/2).
     ``supg_ns``: streamline upwinding of the momentum equation (m1), test function
     z + τ_M (v_κ·∇)z on the strong momentum residual, with the standard
-    τ_M = c (4/Δt² + (2|v_κ|/h)² + 9 (4ν/h²)²)^(−1/2), ν = μ(φ)/ρ(φ). No PSPG
+    τ_M = c ((2/(Δt/2))² + (2|v_κ|/h)² + 9 (4ν/h²)²)^(−1/2), ν = μ(φ)/ρ(φ). No PSPG
     (it spoils the weak divergence constraint of Taylor–Hood).
-    ``supg_ns_tau = "steady"`` drops the 4/Δt² term: the transient τ_M vanishes as
-    Δt is cut, so step cuts remove the stabilisation where it is needed.
     ``grad_div``: C ρ(φ) h |v_κ| (∇·v, ∇·z), which penalises the divergence
     defect of the Taylor–Hood velocity.
-    ``elastic_jacobian``: c (Δt/2) (G(φ) [∇(v − v_κ) B + B ∇(v − v_κ)ᵀ], ∇z) in
-    (m1), the linearisation of the elastic stress G B_{κ+1}(v) in v through the
-    upper-convected term of (m5). It vanishes at the fixed point (v = v_κ), so it
-    changes the sub-iterations, not the solution: the explicit elastic coupling
-    that limits their contraction (factor ≈ G (Δt/2)/μ) becomes implicit.
+    ``supg_phi``: streamline upwinding of the φ transport (m3), test function
+    κ + τ_φ (v_κ·∇)κ on the strong residual, τ_φ = c ((2/(Δt/2))² + (2|v_κ|/h)²)^(−1/2)
+    (mass-conservative: a constant κ does not see it).
     h is the cell diameter. The terms are integrated with ``quadrature_degree``
     (0: 2·degree_v for Navier–Stokes, degree_B + degree_v for B); their
     coefficients are not polynomials and UFL's degree estimate makes assembly
     about ten times dearer.
-    ``supg_phi``: streamline upwinding of the φ transport (m3), test function
-    κ + τ_φ (v_κ·∇)κ on the strong residual, τ_φ = c ((2/(Δt/2))² + (2|v_κ|/h)²)^(−1/2)
-    (mass-conservative: a constant κ does not see it).
-    ``B_lumping``: "none"; "mass": integrate G B_t and α (B − I) of (m5) with the
-    vertex rule (mass lumping; P1 B only), so that a node where G(φ) ≈ 0 is not
-    driven by the G/(Δt/2)-weighted dynamics of its neighbours (forms.elastic_tensor);
-    "full": the upper-convected terms too (first-order-like e_B on Example 1).
     ``B_extrapolation``: how B^{n+1} follows from the converged half step (ex2).
     "linear" is the paper's 2B^{n+1/2} − Bⁿ, i.e. Crank–Nicolson for B. Its
     amplification of the relaxation α(φ)(B − I) is (1 − z)/(1 + z) with
@@ -194,35 +166,22 @@ class Stabilisation:
     """
 
     supg_B: float = 0.0
-    supg_B_tau: str = "transient"
     supg_phi: float = 0.0
     supg_ns: float = 0.0
-    supg_ns_tau: str = "transient"
     grad_div: float = 0.0
-    elastic_jacobian: float = 0.0
     quadrature_degree: int = 0
     B_extrapolation: str = "linear"
-    B_lumping: str = "none"
 
     def __post_init__(self) -> None:
-        if self.B_lumping not in ("none", "mass", "full"):
-            raise ParameterError(f"B_lumping must be 'none', 'mass' or 'full', got {self.B_lumping!r}")
         if self.B_extrapolation not in ("linear", "damped"):
             raise ParameterError(f"B_extrapolation must be 'linear' or 'damped', got {self.B_extrapolation!r}")
         _check_finite(self)
-        _check_nonneg(self, "supg_B", "supg_phi", "supg_ns", "grad_div", "elastic_jacobian", "quadrature_degree")
-        if self.supg_ns_tau not in ("transient", "steady"):
-            raise ParameterError(f"supg_ns_tau must be 'transient' or 'steady', got {self.supg_ns_tau!r}")
-        if self.supg_B_tau not in ("transient", "streamline"):
-            raise ParameterError(
-                f"supg_B_tau must be 'transient' or 'streamline', got {self.supg_B_tau!r}"
-            )
+        _check_nonneg(self, "supg_B", "supg_phi", "supg_ns", "grad_div", "quadrature_degree")
 
     @property
     def active(self) -> bool:
         return (
-            self.supg_B > 0 or self.supg_phi > 0 or self.supg_ns > 0 or self.grad_div > 0 or self.elastic_jacobian > 0
-            or self.B_lumping != "none"
+            self.supg_B > 0 or self.supg_phi > 0 or self.supg_ns > 0 or self.grad_div > 0
         )
 
 
@@ -284,12 +243,6 @@ class SubIterationControl:
     #: with frozen operators: re-factorise when a sweep reduces the largest
     #: increment by less than this factor (0: never within a step)
     refresh_ratio: float = 0.7
-    #: with frozen operators: re-factorise at the first sweep of every K-th step
-    #: (and whenever Δt changes, after a remesh or a restart, and after a slow
-    #: sweep); K > 1 reuses the factors across steps. A restart equals the
-    #: uninterrupted run exactly when it starts where the latter re-factorised
-    #: (checkpoints on remesh steps with ``refresh_every = mesh.remesh_every``)
-    refresh_every: int = 1
     #: with frozen operators: after this many consecutive steps on exact sweeps
     #: (frozen sweeps failed and were retried), start the next ``exact_hold`` steps
     #: with exact sweeps, then try frozen ones again (0: always try them first); a
@@ -305,8 +258,6 @@ class SubIterationControl:
         _check_finite(self)
         if self.operators not in ("current", "frozen"):
             raise ParameterError(f"operators must be 'current' or 'frozen', got {self.operators!r}")
-        if self.refresh_every < 1:
-            raise ParameterError(f"refresh_every must be >= 1, got {self.refresh_every!r}")
         if not 0.0 <= self.refresh_ratio < 1.0:
             raise ParameterError(f"refresh_ratio must be in [0, 1), got {self.refresh_ratio!r}")
         if self.acceleration not in ("none", "aitken", "anderson"):

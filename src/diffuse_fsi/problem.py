@@ -122,14 +122,9 @@ class FSIProblem:
         mass_correction: bool = False,
         stabilisation: Stabilisation = Stabilisation(),
         frozen_operators: bool = False,
-        refresh_every: int = 1,
     ) -> None:
         self.mesh = mesh
         self.frozen_operators = frozen_operators
-        self.refresh_every = refresh_every
-        # steps since the frozen operators were factorised, and the Δt they were made with
-        self._operator_age = 0
-        self._operator_dt: float | None = None
         self._dt: float | None = None  # Δt of the step being prepared
         self._cfl_data: tuple[np.ndarray, fem.Function, fem.Function] | None = None  # h_K, v and φ at midpoints (time.cfl)
         self.stabilisation = stabilisation
@@ -188,9 +183,7 @@ class FSIProblem:
             mobility=const(p.mobility),
             mobility_kind=p.mobility_kind,
             clip_phi=p.clip_phi,
-            viscosity_interpolation=p.viscosity_interpolation,
             fraction=p.fraction,
-            elastic_cutoff=p.elastic_cutoff,
         )
         self.gamma = const(p.gamma)
         self.eps = const(p.eps)
@@ -346,24 +339,15 @@ class FSIProblem:
             A = ufl.TestFunction(self.V_B)
             tau_B, source_B = None, None
             if stab.supg_B > 0:
-                if stab.supg_B_tau == "streamline":
-                    tau_B = stab.supg_B * h / (2.0 * speed)
-                else:
-                    tau_B = stab.supg_B * tau_transient
+                tau_B = stab.supg_B * tau_transient
                 if exact is not None:
                     source_B = elastic_tensor_strong_residual(
                         exact["B"], B_t=exact["B_t"], v=exact["v"], phi=exact["phi"], materials=mat,
                         delta_stab=self.delta_stab,
                     )  # fmt: skip
-            dx_lumped = None
-            if stab.B_lumping != "none":
-                if qd.degree_B != 1:
-                    raise ValueError("stabilisation.B_lumping needs degree_B = 1 (the vertex rule lumps P1 only)")
-                dx_lumped = ufl.dx(domain=self.mesh, metadata={"quadrature_rule": "vertex", "quadrature_degree": 1})
             F = elastic_tensor_residual(
                 Bt, A, B_t=(Bt - B_n) / hdt, v=v_k, phi=phi_new, materials=mat,
                 delta_stab=self.delta_stab, dx=dx_gal, supg_tau=tau_B, source=source_B, dx_stab=dx_B,
-                dx_lumped=dx_lumped, lump_transport=stab.B_lumping == "full",
             )  # fmt: skip
             L_step = None
             if exact is not None:
@@ -400,8 +384,7 @@ class FSIProblem:
         tau_M, grad_div, source_v = None, None, None
         if stab.supg_ns > 0:
             nu = mat.mu(phi_new) / mat.rho(phi_new)
-            transient = (2.0 / hdt) ** 2 if stab.supg_ns_tau == "transient" else 0.0
-            tau_M = stab.supg_ns * (transient + (2.0 * speed / h) ** 2 + 9.0 * (4.0 * nu / h**2) ** 2) ** -0.5
+            tau_M = stab.supg_ns * ((2.0 / hdt) ** 2 + (2.0 * speed / h) ** 2 + 9.0 * (4.0 * nu / h**2) ** 2) ** -0.5
             if exact is not None:
                 source_v = momentum_strong_residual(
                     exact["v"], exact["p"], rho_v_t=exact["rho_v_t"], v_conv=exact["v"],
@@ -411,15 +394,12 @@ class FSIProblem:
                 )  # fmt: skip
         if stab.grad_div > 0:
             grad_div = stab.grad_div * mat.rho(phi_new) * h * speed
-        elastic_jacobian = None
-        if stab.elastic_jacobian > 0 and self.physics.elastic:
-            elastic_jacobian = stab.elastic_jacobian * hdt
         F = navier_stokes_residual(
             v, pr, z, q,
             rho_v_t=(mat.rho(phi_new) * v - mat.rho(phi_n) * v_n) / hdt, v_conv=v_k,
             phi=phi_new, m=m_new, B=B_new, materials=mat, gamma=self.gamma, eps=self.eps,
             body_force=self.body_force, dx=dx_gal, supg_tau=tau_M, grad_div=grad_div, source=source_v,
-            dx_stab=dx_ns, elastic_jacobian=elastic_jacobian,
+            dx_stab=dx_ns,
         )  # fmt: skip
         L_step = None
         if exact is not None:
@@ -565,8 +545,7 @@ class FSIProblem:
         self._dt = dt
         self._set_time(t_n + 0.5 * dt, "half")
         self._iterate_scales = None  # Anderson's per-field scales, fixed within a step
-        if dt != self._operator_dt or self._operator_age >= self.refresh_every:
-            self.refresh_operators()
+        self.refresh_operators()  # frozen operators: factorised at the first sweep of each step
         for solver in self.solvers():
             solver.update_step_terms()
 
@@ -590,8 +569,6 @@ class FSIProblem:
 
     def refresh_operators(self) -> None:
         """Re-assemble and re-factorise every sub-problem at the next sweep (frozen operators)."""
-        self._operator_age = 0
-        self._operator_dt = self._dt
         for solver in self.solvers():
             solver.refresh()
 
@@ -739,7 +716,6 @@ class FSIProblem:
         if self.mass_correction:
             self.correct_mass()
         self.dt_prev = self._dt
-        self._operator_age += 1
 
     def _extrapolate_B(self) -> np.ndarray:
         """B^{n+1} = B^{n+1/2} + w (B^{n+1/2} − Bⁿ): w ≡ 1 (eq. ex2, Crank–Nicolson) or,

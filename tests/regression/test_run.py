@@ -14,7 +14,7 @@ import pytest
 
 from diffuse_fsi.cases import builtin_case_files
 from diffuse_fsi.config import load_case
-from diffuse_fsi.runner import run
+from diffuse_fsi.drivers.run import run
 
 COARSE = [
     "domain.cells=[12, 12]", "mesh.boxes=[]", "mesh.band_h=0", "mesh.remesh_every=0", "physics.eps=0.1", "time.dt=2e-4",
@@ -29,11 +29,9 @@ def _rows(path: Path) -> list[dict[str, str]]:
 
 
 def test_restart_equals_uninterrupted(tmp_path):
-    """To round-off (the issue asks 1e-10): the checkpoint at step 2 is also where the
-    uninterrupted run re-factorises its frozen operators (kept over 4 steps here), as
-    the restarted one must; without that the runs differ by 7e-12."""
-    case = load_case(builtin_case_files()["falling-ball-case1"],
-                     COARSE + ["time.end=0.0008", "subiterations.refresh_every=4"])  # fmt: skip
+    """To round-off: the restarted run re-factorises its frozen operators at its first
+    step, as the uninterrupted run does at every step."""
+    case = load_case(builtin_case_files()["falling-ball-case1"], COARSE + ["time.end=0.0008"])
     full = run(case, tmp_path / "full", quiet=True)
     assert full.steps == 4
     part = tmp_path / "part"
@@ -128,7 +126,7 @@ import csv, json, sys
 from mpi4py import MPI
 from diffuse_fsi.cases import builtin_case_files
 from diffuse_fsi.config import load_case
-from diffuse_fsi.runner import run
+from diffuse_fsi.drivers.run import run
 case = load_case(builtin_case_files()["falling-ball-case1"], COARSE + ["time.end=0.0008"])
 run(case, OUT, quiet=True)
 if MPI.COMM_WORLD.rank == 0:

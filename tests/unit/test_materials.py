@@ -69,16 +69,3 @@ def test_fraction_rejections():
         Physics(fraction="smoothstep", trace_term=True)
 
 
-@pytest.mark.parametrize("fraction", ["linear", "smoothstep"])
-def test_elastic_cutoff(fraction):
-    """φ_c = 0.5: G = G_F = 0 for φ ≥ 0.5, G_S at φ = −1, G at φ = −0.25 (ψ = 0) is
-    G_S/2; μ and α do not change."""
-    m = MaterialLaws(**BALL, fraction=fraction, elastic_cutoff=0.5)
-    ref = laws(fraction)
-    for phi, G in ((0.5, 0.0), (0.9, 0.0), (1.0, 0.0), (-1.0, 5e5), (-0.25, 2.5e5)):
-        assert value(m.G(fem.Constant(MSH, phi))) == pytest.approx(G, rel=1e-12, abs=1e-9), phi
-    p = fem.Constant(MSH, 0.3)
-    assert value(m.mu(p)) == pytest.approx(value(ref.mu(p)), rel=1e-14)
-    assert value(m.alpha(p)) == pytest.approx(value(ref.alpha(p)), rel=1e-14)
-    with pytest.raises(ParameterError, match="elastic_cutoff"):
-        Physics(elastic_cutoff=-1.0)

@@ -34,7 +34,7 @@ def names(name: str) -> str:
 def test_physics_float_fields_are_all_covered():
     assert PHYSICS_FLOATS == [
         "rho_F", "rho_S", "mu_F", "mu_S", "G_F", "G_S", "alpha_F", "gamma", "eps",
-        "mobility", "delta_stab", "elastic_cutoff",
+        "mobility", "delta_stab",
     ]  # fmt: skip
 
 
@@ -210,21 +210,17 @@ def test_solver_options_are_independent_copies():
     assert a.projection["ksp_rtol"] == 1e-13 and a.projection is not b.projection
 
 
-# --- stabilisation, acceleration, viscosity law ----------------------------------
+# --- stabilisation, acceleration ----------------------------------
 from diffuse_fsi.parameters import Stabilisation  # noqa: E402
 
 
-@pytest.mark.parametrize("name", ["supg_B", "supg_ns", "grad_div", "elastic_jacobian", "quadrature_degree"])
+@pytest.mark.parametrize("name", ["supg_B", "supg_phi", "supg_ns", "grad_div", "quadrature_degree"])
 def test_stabilisation_rejects_negative(name):
     with pytest.raises(ParameterError, match=name):
         Stabilisation(**{name: -1})
 
 
-def test_stabilisation_rejects_unknown_tau_and_defaults_off():
-    with pytest.raises(ParameterError, match="supg_B_tau"):
-        Stabilisation(supg_B_tau="upwind")
-    with pytest.raises(ParameterError, match="supg_ns_tau"):
-        Stabilisation(supg_ns_tau="streamline")
+def test_stabilisation_defaults_off():
     assert not Stabilisation().active
     assert Stabilisation(grad_div=0.5).active
 
@@ -240,7 +236,6 @@ def test_stabilisation_rejects_unknown_tau_and_defaults_off():
         ({"operators": "lagged"}, "operators"),
         ({"refresh_ratio": 1.0}, "refresh_ratio"),
         ({"refresh_ratio": -0.1}, "refresh_ratio"),
-        ({"refresh_every": 0}, "refresh_every"),
         ({"exact_after": -1}, "exact_after"),
         ({"exact_hold": 0}, "exact_hold"),
         ({"exact_subproblems": ("navier_stokes", "stokes")}, "exact_subproblems"),
@@ -252,13 +247,6 @@ def test_subiteration_acceleration_rejections(kwargs, match):
         SubIterationControl(**kwargs)
 
 
-def test_viscosity_interpolation_rejections():
-    with pytest.raises(ParameterError, match="viscosity_interpolation"):
-        Physics(viscosity_interpolation="geometric")
-    with pytest.raises(ParameterError, match="mu_F > 0 and mu_S > 0"):
-        Physics(viscosity_interpolation="harmonic", mu_S=0.0)
-
-
 @pytest.mark.parametrize("kwargs", [{"grow_after": -1}, {"grow_iterations": 0}, {"grow_backoff": -1}])
 def test_step_controller_rejections(kwargs):
     with pytest.raises(ParameterError, match="grow"):
@@ -266,15 +254,9 @@ def test_step_controller_rejections(kwargs):
 
 
 @pytest.mark.parametrize(
-    "kwargs, match", [({"B_extrapolation": "cubic"}, "B_extrapolation"), ({"B_lumping": "row-sum"}, "B_lumping")]
+    "kwargs, match", [({"B_extrapolation": "cubic"}, "B_extrapolation")]
 )
 def test_stabilisation_choice_rejections(kwargs, match):
     with pytest.raises(ParameterError, match=match):
         Stabilisation(**kwargs)
 
-
-def test_elastic_cutoff_rejections():
-    with pytest.raises(ParameterError, match="elastic_cutoff"):
-        Physics(elastic_cutoff=1.5)
-    with pytest.raises(ParameterError, match="trace_term"):
-        Physics(elastic_cutoff=0.5, trace_term=True)

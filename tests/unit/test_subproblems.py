@@ -429,11 +429,9 @@ def sheared_suction_p(x, t):
 
 
 STAB_NS = Stabilisation(supg_ns=1.0, grad_div=0.5)
-STAB_NS_STEADY = Stabilisation(supg_ns=1.0, supg_ns_tau="steady", grad_div=0.5)
 
 
-@pytest.mark.parametrize("stab", [Stabilisation(), STAB_NS, STAB_NS_STEADY],
-                         ids=["galerkin", "supg+grad-div", "steady-supg+grad-div"])  # fmt: skip
+@pytest.mark.parametrize("stab", [Stabilisation(), STAB_NS], ids=["galerkin", "supg+grad-div"])
 @pytest.mark.parametrize("flow, pressure", [(poiseuille, poiseuille_p), (sheared_suction, sheared_suction_p)])
 def test_navier_stokes_reproduces_polynomial_flow(flow, pressure, stab):
     """φ ≡ 1, G = 0 (no B sub-problem), v prescribed on all of ∂Ω from the exact
@@ -480,16 +478,15 @@ def divergence_free_B(x, t):
 
 @pytest.mark.parametrize(
     "stab",
-    [Stabilisation(), Stabilisation(supg_B=1.0), Stabilisation(supg_B=1.0, supg_B_tau="streamline"),
-     Stabilisation(supg_B=1.0, supg_ns=1.0, grad_div=0.5, elastic_jacobian=1.0)],
-    ids=["galerkin", "supg-transient", "supg-streamline", "all"],
+    [Stabilisation(), Stabilisation(supg_B=1.0), Stabilisation(supg_B=1.0, supg_ns=1.0, grad_div=0.5)],
+    ids=["galerkin", "supg", "all"],
 )  # fmt: skip
 def test_stabilised_B_transport_is_exact_on_a_representable_solution(stab):
     """A solid (φ ≡ −1, α = 0) in uniform translation v ≡ U carrying a divergence-free
     B linear in x and t: B = B₀(x − U t) solves (m5) and lies in P1 × (midpoint in
     time), so every consistent method reproduces it to round-off; an inconsistent
     streamline term would not: dropping B_t from its residual gives B errors of
-    6.6e-3 (transient τ) and 2.5e-2 (streamline τ). Measured: B error <= 1.9e-13,
+    6.6e-3. Measured: B error <= 1.9e-13,
     v error <= 8e-14."""
     msh = dmesh.create_unit_square(COMM, 6, 6)
     physics = Physics(rho_F=1.0, rho_S=2.0, mu_F=1.0, mu_S=0.5, G_F=0.0, G_S=3.0, alpha_F=1.0,
@@ -594,16 +591,14 @@ def test_fluid_at_rest_converges():
     assert l2(problem.level("v")) < 1e-14
 
 
-@pytest.mark.parametrize("lumping", ["none", "mass", "full"])
-def test_B_lumping_keeps_identity_where_G_vanishes(lumping):
+def test_B_leaves_identity_next_to_a_sharp_structure():
     """A structure (φ = −1, x < 1/2) beside a fluid with G_F = 0 (x > 1/2), v⁰ = 0,
     B⁰ = I + E everywhere. The exact B is B⁰ in the structure (α = 0) and I in the
     fluid at the half step (G = 0: α(B − I) = 0). With consistent quadrature, fluid
     nodes next to the structure see G B_t of their neighbours through the element
     integrals, ~G/(α Δt/2) times their own relaxation: B leaves I there (measured
-    |B − I| = 0.025, 8 % of |E|, next to the structure). With ``B_lumping`` each node
-    sees its own G and α: the fluid nodes are I to round-off ("full") or to 3e-7
-    ("mass": G B_t and α(B − I) lumped only)."""
+    |B − I| = 0.025, 8 % of |E|, next to the structure): the finite-ε rim that a
+    sharper law has to resolve on the mesh."""
     msh = dmesh.create_unit_square(COMM, 8, 8)
     phys = Physics(rho_F=1.0, rho_S=1.0, mu_F=1.0, mu_S=1.0, G_F=0.0, G_S=1.0, alpha_F=1.0,
                    gamma=0.0, eps=0.1, mobility=0.0)  # fmt: skip
@@ -615,7 +610,6 @@ def test_B_lumping_keeps_identity_where_G_vanishes(lumping):
             phi=lambda x: ufl.conditional(ufl.lt(x[0], 0.5 - 1e-9), -1.0, 1.0),
             B=lambda x: constant(msh, sym(B0)),
         ),
-        stabilisation=Stabilisation(B_lumping=lumping),
     )
     infos = list(time_steps(Restricted(problem, increments=("phi", "B")), dt=0.01, t_end=0.01))
     assert [i.status for i in infos] == [CONVERGED]
@@ -625,12 +619,4 @@ def test_B_lumping_keeps_identity_where_G_vanishes(lumping):
     B = problem.B["new"].x.array.reshape(len(X), -1)
     E = np.abs(B - np.array([1.0, 0.0, 1.0]))
     fluid = X > 0.5 + 1e-9
-    solid = X < 0.5 - 1e-9
-    if lumping != "none":
-        # "mass": the fluid nodes still see G[(v·∇)B − (∇v)B − B(∇v)ᵀ] of their
-        # neighbours, with the small v the jump drives (measured 2.9e-7)
-        assert E[fluid].max() < (1e-12 if lumping == "full" else 1e-5)
-        # the structure moves a little (the jump of G(B − I) at x = 1/2 drives a flow)
-        assert np.abs(B[solid] - B0).max() < 1e-3
-    else:
-        assert E[fluid].max() > 1e-2 * np.abs(B0 - np.array([1.0, 0.0, 1.0])).max()
+    assert E[fluid].max() > 1e-2 * np.abs(B0 - np.array([1.0, 0.0, 1.0])).max()

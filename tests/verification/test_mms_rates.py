@@ -87,11 +87,9 @@ from dataclasses import replace  # noqa: E402
 
 from diffuse_fsi.parameters import Stabilisation, SubIterationControl  # noqa: E402
 
-# the streamline τ_B (h/(2|v|)) is the large one here: the transient τ_B, τ_M and
-# grad–div are O(Δt), O(h²/ν) and O(h|v|/μ) small in this viscous regime
-STABILISED = Stabilisation(
-    supg_B=1.0, supg_B_tau="streamline", supg_phi=1.0, supg_ns=1.0, grad_div=0.5, elastic_jacobian=1.0
-)
+# every term on: the transient τ_B, τ_φ, τ_M and grad–div are O(Δt), O(h²/ν) and
+# O(h|v|/μ) in this viscous regime
+STABILISED = Stabilisation(supg_B=1.0, supg_phi=1.0, supg_ns=1.0, grad_div=0.5)
 
 
 @pytest.fixture(scope="module")
@@ -151,27 +149,6 @@ def test_frozen_operators_reach_the_same_fixed_point(serial_results, name):
         for key in KEYS:
             assert getattr(r, key) == pytest.approx(getattr(plain, key), rel=1e-7), (lv, key)
         assert abs(r.subiterations_mean - plain.subiterations_mean) <= 0.5, (lv, r.subiterations_mean)
-
-
-def test_frozen_factors_reused_across_steps(serial_results):
-    """``refresh_every = 3``: one factorisation per sub-problem every 3 steps (none
-    within a step with ``refresh_ratio = 0``), and the same errors as the plain
-    scheme to the stopping tolerance."""
-    from diffuse_fsi.mms import build_problem
-    from diffuse_fsi.scheme import time_steps
-
-    name = "mms-case1"
-    base = MMS_CASES[name]
-    control = replace(base.control, operators="frozen", refresh_every=3, refresh_ratio=0.0)
-    case = replace(base, control=control)
-    problem, dt = build_problem(case, 0, MPI.COMM_SELF)
-    infos = list(time_steps(problem, dt=dt, t_end=6 * dt, control=control))
-    assert len(infos) == 6
-    assert all(s.counts["exact"] == 2 for s in problem.solvers()), [s.counts for s in problem.solvers()]
-    for lv, plain in zip(LEVELS, serial_results[name]):
-        r = run_level(case, lv, MPI.COMM_SELF)
-        for key in KEYS:
-            assert getattr(r, key) == pytest.approx(getattr(plain, key), rel=1e-7), (lv, key)
 
 
 def test_exact_sweeps_of_some_subproblems_keep_the_others_frozen():

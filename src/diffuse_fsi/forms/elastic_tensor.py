@@ -51,8 +51,6 @@ def elastic_tensor_residual(
     supg_velocity: Any | None = None,
     source: Any | None = None,
     dx_stab: ufl.Measure | None = None,
-    dx_lumped: ufl.Measure | None = None,
-    lump_transport: bool = False,
 ) -> ufl.Form:
     """Residual of (m5) with diffusive stabilisation, linear in B.
 
@@ -69,20 +67,12 @@ def elastic_tensor_residual(
         supg_velocity: the streamline direction w (default ``v``).
         source: the strong right-hand side f_B in the streamline term.
         dx_stab: the measure of the streamline term (default ``dx``).
-        dx_lumped: the measure of G B_t and α (B − I) (default ``dx``); a vertex
-            rule lumps them, so that each node sees G/(Δt/2) and α at itself only.
-        lump_transport: also integrate G[(v·∇)B − (∇v)B − B(∇v)ᵀ] with
-            ``dx_lumped`` (measured: e_B of Example 1 then converges at rate ≈ 1.5).
     """
     I = ufl.Identity(len(v))  # noqa: E741
-    dx_G = dx if dx_lumped is None else dx_lumped
     G = materials.G(phi)
-    if lump_transport:
-        F = G * ufl.inner(upper_convected_derivative(B, B_t, v), A) * dx_G
-    else:
-        F = G * ufl.inner(B_t, A) * dx_G
-        F += G * ufl.inner(upper_convected_transport(B, v), A) * dx
-    F += materials.alpha(phi) * ufl.inner(B - I, A) * dx_G
+    F = G * ufl.inner(B_t, A) * dx
+    F += G * ufl.inner(upper_convected_transport(B, v), A) * dx
+    F += materials.alpha(phi) * ufl.inner(B - I, A) * dx
     F += delta_stab * ufl.inner(ufl.grad(B), ufl.grad(A)) * dx
     if supg_tau is not None:
         w = v if supg_velocity is None else supg_velocity

@@ -58,7 +58,6 @@ def navier_stokes_residual(
     grad_div: Any | None = None,
     source: Any | None = None,
     dx_stab: ufl.Measure | None = None,
-    elastic_jacobian: Any | None = None,
 ) -> ufl.Form:
     """Residual of (m1)–(m2), linear in (v, p).
 
@@ -79,8 +78,6 @@ def navier_stokes_residual(
         dx_stab: the measure of the stabilisation terms (default ``dx``); their
             coefficients (τ, μ(φ), ...) are not polynomials, so a fixed quadrature
             degree keeps their assembly cheap.
-        elastic_jacobian: ``None`` (off) or the coefficient c (Δt/2) of the
-            linearised elastic stress, which vanishes at the fixed point v = v_conv.
     """
     dxs = dx if dx_stab is None else dx_stab
     rho = materials.rho(phi)
@@ -109,10 +106,6 @@ def navier_stokes_residual(
         F += supg_tau * ufl.inner(R, ufl.dot(ufl.grad(z), v_conv)) * dxs
     if grad_div is not None:
         F += grad_div * ufl.div(v) * ufl.div(z) * dxs
-    if elastic_jacobian is not None:
-        # δ(G B_{κ+1}) ≈ (Δt/2) G [∇δv B + B ∇δvᵀ], δv = v − v_κ (upper-convected term of (m5))
-        gdv = ufl.grad(v - v_conv)
-        F += elastic_jacobian * materials.G(phi) * ufl.inner(gdv * B + B * gdv.T, ufl.grad(z)) * dx
     return F
 
 
