@@ -35,7 +35,6 @@ import numpy as np
 import ufl
 from petsc4py import PETSc
 
-from diffuse_fsi.scheme import SweepError
 from diffuse_fsi.timing import PhaseTimer
 
 DIRECT: dict[str, Any] = {
@@ -45,8 +44,9 @@ DIRECT: dict[str, Any] = {
 }
 
 
-class LinearSolveError(SweepError):
-    """A KSP did not converge."""
+class LinearSolveError(RuntimeError):
+    """A KSP did not converge (the discrete problem reports it to the scheme as a
+    failed sweep)."""
 
 
 class LinearSolver:

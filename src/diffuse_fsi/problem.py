@@ -33,7 +33,7 @@ from diffuse_fsi.forms import (
     elastic_tensor_residual,
     navier_stokes_residual,
 )
-from diffuse_fsi.linalg import LinearSolver, paired_rows
+from diffuse_fsi.linalg import LinearSolveError, LinearSolver, paired_rows
 from diffuse_fsi.materials import MaterialLaws
 from diffuse_fsi.mesh import cell_sizes
 from diffuse_fsi.forms.cahn_hilliard import phase_strong_residual
@@ -46,6 +46,7 @@ from diffuse_fsi.parameters import (
     Stabilisation,
     SubIterationControl,
 )
+from diffuse_fsi.scheme import SweepError
 from diffuse_fsi.timing import PhaseTimer
 
 #: A field given as a UFL expression of the spatial coordinate x and time t.
@@ -591,12 +592,13 @@ class FSIProblem:
             levels["new"].x.array[:] = prev
 
     def substeps(self) -> list[tuple[str, Callable[[], None]]]:
-        """The sweep CH → B → NS of Algorithm 1."""
+        """The sweep CH → B → NS of Algorithm 1; a linear solve that fails ends the
+        sweep as a :class:`~diffuse_fsi.scheme.SweepError` (a diverged attempt)."""
         steps: list[tuple[str, Callable[[], None]]] = [("cahn_hilliard", self.solve_cahn_hilliard)]
         if self.B_solver is not None:
             steps.append(("elastic_tensor", self.solve_elastic_tensor))
         steps.append(("navier_stokes", self.solve_navier_stokes))
-        return steps
+        return [(name, _reported_as_sweep_error(solve)) for name, solve in steps]
 
     def solve_cahn_hilliard(self) -> None:
         self.ch_solver.solve()
@@ -785,3 +787,13 @@ class FSIProblem:
         if name == "B":
             return self.B[key]
         raise KeyError(name)
+
+
+def _reported_as_sweep_error(solve: Callable[[], None]) -> Callable[[], None]:
+    def run() -> None:
+        try:
+            solve()
+        except LinearSolveError as exc:
+            raise SweepError(str(exc)) from exc
+
+    return run

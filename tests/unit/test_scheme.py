@@ -16,19 +16,19 @@ from __future__ import annotations
 
 import math
 import re
+from collections.abc import Callable
 from dataclasses import replace
-from typing import Callable
 
 import pytest
 
 from diffuse_fsi.parameters import SubIterationControl
 from diffuse_fsi.scheme import (
-    SweepError,
     CONVERGED,
     DIVERGED,
     MAX_ITER,
     STALLED,
     SubIterationError,
+    SweepError,
     fixed_point,
     time_steps,
 )
@@ -747,12 +747,10 @@ class BrokenSolveFake(FrozenFake):
 
 
 def test_a_failed_solve_is_a_diverged_attempt_not_the_end_of_the_run():
-    """A solve that raises SweepError (as LinearSolveError does) ends the attempt as
+    """A solve that raises SweepError (as the problem reports a failed linear solve,
+    tests/unit/test_subproblems.py) ends the attempt as
     diverged: with frozen operators the step is retried with exact sweeps, otherwise
     Δt is cut; the run goes on either way."""
-    from diffuse_fsi.linalg import LinearSolveError
-
-    assert issubclass(LinearSolveError, SweepError)
     fake = BrokenSolveFake(frozen_rate=0.1)
     control = SubIterationControl(tol=1e-8, max_iter=20, cut_steps=True, operators="frozen")
     infos = list(time_steps(fake, dt=0.5, t_end=1.0, control=control))

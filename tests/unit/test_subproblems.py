@@ -620,3 +620,28 @@ def test_B_leaves_identity_next_to_a_sharp_structure():
     E = np.abs(B - np.array([1.0, 0.0, 1.0]))
     fluid = X > 0.5 + 1e-9
     assert E[fluid].max() > 1e-2 * np.abs(B0 - np.array([1.0, 0.0, 1.0])).max()
+
+
+def test_a_failed_linear_solve_is_a_sweep_error(monkeypatch):
+    """The linear-algebra layer knows nothing of the scheme: a KSP that does not
+    converge raises LinearSolveError, and the problem's sweep reports it to the
+    scheme as a SweepError (a diverged attempt: retried exactly, or Δt cut)."""
+    from diffuse_fsi.linalg import LinearSolveError
+    from diffuse_fsi.scheme import SweepError
+
+    assert not issubclass(LinearSolveError, SweepError)
+    msh = dmesh.create_rectangle(COMM, [np.array([0.0, 0.0]), np.array([2.0, 1.0])], [4, 2])
+    problem = FSIProblem(msh, PHYS_NS, velocity_bcs=[VelocityDirichlet(boundary_facets(msh), None)],
+                         initial=InitialData(phi=lambda x: constant(msh, 1.0)))  # fmt: skip
+
+    def broken() -> None:
+        raise LinearSolveError("navier_stokes: KSP diverged (reason -9)")
+
+    monkeypatch.setattr(problem.ns_solver, "solve", broken)
+    problem.prepare_step(0.0, 0.1)
+    problem.predict()
+    steps = dict(problem.substeps())
+    steps["cahn_hilliard"]()
+    with pytest.raises(SweepError, match="KSP diverged") as exc:
+        steps["navier_stokes"]()
+    assert isinstance(exc.value.__cause__, LinearSolveError)
