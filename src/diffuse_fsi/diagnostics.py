@@ -125,9 +125,18 @@ Keys returned by :meth:`Diagnostics.__call__` (energies and geometry at level
 ``energy_change``                     total_energy − total_energy_prev
 ``energy_balance_residual``           energy_change − Δt · energy_rate
 ``energy_balance_residual_discrete``  energy_balance_residual − Δt · divergence_power
+``sharp_area``                        sub-cell accurate measures of {φ < 0} at level
+``sharp_centroid_x|y|z``              ``"n"`` (:mod:`diffuse_fsi.sharp`): area/volume,
+``sharp_velocity_x|y|z``              centroid, mean velocity, length/area of φ = 0,
+``sharp_perimeter``                   circularity (2D) / sphericity (3D); with
+``sharp_circularity``                 several bodies also ``*_1``, ``*_2``, …
 ====================================  ===============================================
 
 "Vertical" is the last coordinate: y in 2D, z in 3D.
+
+The ``sharp_*`` columns come from a :class:`~diffuse_fsi.sharp.SharpDiagnostics`
+(``sharp_subdivisions``, ``sharp_centers``); they are left out on meshes it does not
+handle (non-simplex cells or curved geometry) and with ``sharp_subdivisions=None``.
 """
 
 from __future__ import annotations
@@ -143,6 +152,7 @@ from mpi4py import MPI
 from diffuse_fsi.forms.navier_stokes import symgrad
 from diffuse_fsi.materials import clip, double_well, solid_fraction
 from diffuse_fsi.problem import FSIProblem
+from diffuse_fsi.sharp import SharpDiagnostics
 
 _AXES = ("x", "y", "z")
 
@@ -170,9 +180,19 @@ class Diagnostics:
         problem: the problem (its fields are read, never written).
         quadrature_degree: fixed quadrature degree for every form; ``None``
             lets UFL estimate it per integrand (W(φ) with P2 φ: degree 8).
+        sharp_subdivisions: ``subdivisions`` of the sharp-interface columns
+            (:class:`~diffuse_fsi.sharp.SharpDiagnostics`); ``None``: no such columns.
+        sharp_centers: seeds of the body centres for them (``None``: one body).
     """
 
-    def __init__(self, problem: FSIProblem, *, quadrature_degree: int | None = None) -> None:
+    def __init__(
+        self,
+        problem: FSIProblem,
+        *,
+        quadrature_degree: int | None = None,
+        sharp_subdivisions: int | None = 2,
+        sharp_centers: Any = None,
+    ) -> None:
         self.problem = problem
         self.comm = problem.comm
         mesh = problem.mesh
@@ -239,6 +259,10 @@ class Diagnostics:
 
         self._names = list(integrands)
         self._forms = [fem.form(e * dx) for e in integrands.values()]
+        # --- sharp-interface measures of {φ < 0} (diffuse_fsi.sharp) ------------------
+        self.sharp: SharpDiagnostics | None = None
+        if sharp_subdivisions is not None and SharpDiagnostics.supported(problem):
+            self.sharp = SharpDiagnostics(problem, subdivisions=sharp_subdivisions, centers=sharp_centers)
 
         # --- nodal data of φ for extrema and gaps ---------------------------------
         V_phi = problem.V_phi
@@ -384,4 +408,6 @@ class Diagnostics:
         out["energy_balance_residual_discrete"] = (
             out["energy_balance_residual"] - dt * out["divergence_power"]
         )
+        if self.sharp is not None:
+            out.update(self.sharp())
         return out
