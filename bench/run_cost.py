@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Any
 
 # the groups that are the time stepping proper; "compile" is excluded everywhere
-# because it happens inside setup.build and remesh.build (runner._Timings)
+# because it happens inside setup.build and remesh.build (diffuse_fsi.io.logs.Timings)
 STEPPING = ("cahn_hilliard", "elastic_tensor", "navier_stokes", "projection", "scheme", "extrapolation", "mass_correction")
 
 

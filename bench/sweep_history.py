@@ -68,9 +68,9 @@ def main() -> None:
     ckpt = CheckpointSet(CheckpointStore(args.run_dir / "checkpoint", comm).select(), comm)
     points = ckpt.load_points() if case.mesh.remesh_every else None
     if points is not None:
-        from diffuse_fsi import remesh
+        from diffuse_fsi.cases import adapted_mesh
 
-        problem = build_problem(case, comm, msh=remesh.adapted_mesh(case, points, comm))
+        problem = build_problem(case, comm, msh=adapted_mesh(case, points, comm))
     else:
         problem = build_problem(case, comm)
     problem.mesh_points = points

@@ -26,6 +26,7 @@ from typing import TYPE_CHECKING, Any, Sequence
 from mpi4py import MPI
 
 from diffuse_fsi.config import Body, Case, ConfigError, Domain, MeshRefinement, Output, Time, Wall, dump_toml
+from diffuse_fsi.drivers.run import NonFiniteStateError, RunSummary, run
 from diffuse_fsi.parameters import (
     Discretisation,
     ParameterError,
@@ -33,7 +34,6 @@ from diffuse_fsi.parameters import (
     Stabilisation,
     SubIterationControl,
 )
-from diffuse_fsi.runner import NonFiniteStateError, RunSummary, run
 from diffuse_fsi.scheme import StepInfo, SubIterationError, time_steps
 
 if TYPE_CHECKING:

@@ -6,10 +6,13 @@ Built-in cases are TOML files shipped in ``diffuse_fsi/case_files/`` (copy and e
 
 from __future__ import annotations
 
+import dataclasses
+import gc
 import math
+import time
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 import dolfinx.fem as fem
 import numpy as np
@@ -18,6 +21,7 @@ from mpi4py import MPI
 
 from diffuse_fsi import config
 from diffuse_fsi import mesh as meshing
+from diffuse_fsi import remesh
 from diffuse_fsi.config import Case, ConfigError, load_case, velocity_value
 from diffuse_fsi.expressions import Expression, to_ufl
 from diffuse_fsi.parameters import SolverOptions
@@ -124,6 +128,8 @@ def build_problem(case: Case, comm: MPI.Comm = MPI.COMM_WORLD, msh: Any = None, 
     msh.topology.create_connectivity(fdim, msh.topology.dim)
     eps = case.physics.eps
     walls = meshing.WALLS_2D if d == 2 else meshing.WALLS_3D
+    if case.manufactured.solution:
+        return _manufactured_problem(case, msh, tags, walls, timer)
     velocity_bcs: list[VelocityDirichlet] = []
     phase_bcs: list[PhaseDirichlet] = []
     for i, wall in enumerate(walls):
@@ -161,26 +167,99 @@ def build_problem(case: Case, comm: MPI.Comm = MPI.COMM_WORLD, msh: Any = None, 
             phi0 = lambda x: ufl.conditional(ufl.le(signed_distance_ufl(case, x), 0.0), -1.0, 1.0)  # noqa: E731
     else:
         phi0 = lambda x: 1.0 + 0.0 * x[0]  # noqa: E731  pure fluid
-    s = case.solvers
     problem = FSIProblem(
-        msh,
-        case.physics,
-        initial=InitialData(phi=phi0),
-        velocity_bcs=velocity_bcs,
-        phase_bcs=phase_bcs,
-        discretisation=case.discretisation,
-        solver_options=SolverOptions(
-            cahn_hilliard=dict(s.cahn_hilliard), elastic_tensor=dict(s.elastic_tensor),
-            navier_stokes=dict(s.navier_stokes),
-        ),  # fmt: skip
+        msh, case.physics, initial=InitialData(phi=phi0), velocity_bcs=velocity_bcs, phase_bcs=phase_bcs,
         mass_correction=case.numerics.mass_correction and bool(case.bodies or case.initial.phi),
-        timer=timer,
-        stabilisation=case.stabilisation,
-        frozen_operators=case.subiterations.operators == "frozen",
-    )
+        timer=timer, **_numerics(case),
+    )  # fmt: skip
     problem.increment_floor = case.subiterations.increment_floor
+    return problem
+
+
+def _numerics(case: Case) -> dict[str, Any]:
+    """The FSIProblem arguments every case sets the same way."""
+    s = case.solvers
+    return {
+        "discretisation": case.discretisation,
+        "solver_options": SolverOptions(cahn_hilliard=dict(s.cahn_hilliard), elastic_tensor=dict(s.elastic_tensor),
+                                        navier_stokes=dict(s.navier_stokes)),
+        "stabilisation": case.stabilisation,
+        "frozen_operators": case.subiterations.operators == "frozen",
+    }  # fmt: skip
+
+
+def _manufactured_problem(case: Case, msh: Any, tags: Any, walls: Sequence[str], timer: Any) -> FSIProblem:
+    """A case with ``[manufactured] solution``: v = v_ref on every wall, φ with
+    homogeneous Neumann conditions, the exact fields at t = 0 as initial data and
+    the forcing that makes them exact (diffuse_fsi.solutions)."""
+    from diffuse_fsi.solutions import SOLUTIONS
+
+    exact, _ = SOLUTIONS[case.manufactured.solution]
+    facets = np.unique(np.concatenate([meshing.wall_facets(msh, tags, wall) for wall in walls]))
+    problem = FSIProblem(
+        msh, case.physics, velocity_bcs=[VelocityDirichlet(facets, exact.v)], exact=exact, timer=timer,
+        **_numerics(case),
+    )  # fmt: skip
+    problem.increment_floor = case.subiterations.increment_floor
+    problem.set_initial_exact(0.0)
     return problem
 
 
 def load_builtin_or_file(name_or_path: str, overrides: list[str] = (), preset: str | None = None) -> Case:  # type: ignore[assignment]
     return load_case(resolve_case_path(name_or_path), list(overrides), preset)
+
+
+# --- the moving band (mesh.remesh_every) -------------------------------------------
+
+
+def base_case(case: Any) -> Any:
+    """The case without its initial-interface band (the base of every remesh)."""
+    return dataclasses.replace(case, mesh=dataclasses.replace(case.mesh, band_h=0.0))
+
+
+def adapted_mesh(case: Any, points: np.ndarray, comm: MPI.Comm) -> Any:
+    """The base mesh refined to ``mesh.band_h`` within ``mesh.band_width`` of ``points``."""
+    base = build_mesh(base_case(case), comm)
+    m = case.mesh
+    # the band is only as sharp as the node spacing of the points: thin them to h/2
+    pts = remesh.decimate(points, 0.5 * m.band_h)
+    # refine_band asks whether the distance is below width + h (h ≤ the base cell's
+    # diameter): beyond that, a lower bound does
+    dom = case.domain
+    h_base = np.sqrt(dom.dim) * max((u - lo) / n for lo, u, n in zip(dom.lower, dom.upper, dom.cells))
+    distance = remesh.distance_to_points(pts, cutoff=m.band_width + 1.01 * h_base)
+    return meshing.refine_band(base, distance, m.band_width, m.band_h, max_rounds=m.max_rounds)
+
+
+def rebuild_on_interface(case: Case, problem: Any, comm: MPI.Comm, timer: Any) -> tuple[FSIProblem, dict[str, float]]:
+    """A new problem on a mesh refined around the current interface, with every
+    time level carried over (diffuse_fsi.remesh), and its ``remesh.csv`` entry; the
+    old problem is destroyed."""
+    t0 = time.perf_counter()
+    with timer("remesh", "mesh"):
+        points = remesh.interface_points(problem)
+        msh = adapted_mesh(case, points, comm)
+    t1 = time.perf_counter()
+    with timer("remesh", "build"):
+        new = build_problem(case, comm, msh=msh, timer=timer)
+    t2 = time.perf_counter()
+    with timer("remesh", "transfer"):
+        defects = remesh.transfer(problem, new)
+        # free the old mesh's factors and fields now: left to the garbage collector, the
+        # old problems' reference cycles outlive many remeshes (measured at the paper's
+        # resolution on 2 ranks: +0.8 GB per rank per remesh)
+        problem.destroy()
+        gc.collect()
+        new.mesh_points = points
+    t3 = time.perf_counter()
+    tdim = msh.topology.dim
+    return new, {
+        "cells": msh.topology.index_map(tdim).size_global,
+        "cells_before": problem.mesh.topology.index_map(tdim).size_global,
+        "interface_points": len(points),
+        "mesh_s": t1 - t0,
+        "build_s": t2 - t1,
+        "transfer_s": t3 - t2,
+        "mass_defect_n": defects.get("n", 0.0),
+        "mass_defect_nm1": defects.get("nm1", 0.0),
+    }

@@ -58,14 +58,15 @@ def build_parser() -> argparse.ArgumentParser:
         "(copy it to start a case of your own) and their presets. Writes nothing."))  # fmt: skip
     conv = sub.add_parser("convergence", help="manufactured-solution convergence study (paper Example 1)",
                           description=(
-        "Run the manufactured-solution study of the paper's Example 1 on the given levels and write "
+        "Run the manufactured-solution study of a case (the paper's Example 1: mms-case1, mms-case2) on "
+        "the given levels (level i divides the cell size, time.dt and physics.eps by 2^i) and write "
         "OUT/convergence.json (errors and rates), convergence.png, norms.csv and norms.png "
         "(default OUT: results/CASE; an existing study is replaced only with --overwrite)."))  # fmt: skip
-    conv.add_argument("case", help="a built-in manufactured case: mms-case1 or mms-case2")
+    conv.add_argument("case", help="a manufactured case: mms-case1, mms-case2 or a .toml with [manufactured]")
     conv.add_argument("--levels", default="0,1,2,3", help="comma-separated refinement levels (default 0,1,2,3)")
     conv.add_argument("--out", default=None, help="output directory (default results/CASE)")
     conv.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                      help="override stabilisation.*, subiterations.* or physics.* (e.g. stabilisation.supg_B=1), repeatable")  # fmt: skip
+                      help="override a case key of level 0 (e.g. stabilisation.supg_B=1), repeatable")  # fmt: skip
     conv.add_argument("--quiet", action="store_true", help="no progress bar")
     conv.add_argument("--overwrite", action="store_true", help="replace the results OUT holds")
     run = sub.add_parser("run", help="run a case (a built-in name or a .toml file)", description=(
@@ -112,17 +113,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _cmd_cases() -> int:
-    from diffuse_fsi.mms import MMS_CASES
-
     from diffuse_fsi.cases import builtin_case_files
     from diffuse_fsi.config import load_case
 
-    for name, case in MMS_CASES.items():
-        print(f"{name:<22} {case.description}  [diffuse-fsi convergence]")
     for name, path in sorted(builtin_case_files().items()):
         c = load_case(path)
+        command = "diffuse-fsi convergence" if c.manufactured.solution else "diffuse-fsi run"
         presets = f" presets: {', '.join(c.presets)}" if c.presets else ""
-        print(f"{name:<22} {c.case.description}  [diffuse-fsi run; {path}]{presets}")
+        print(f"{name:<22} {c.case.description}  [{command}; {path}]{presets}")
     return 0
 
 
@@ -156,8 +154,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     except (ConfigError, RunDirectoryError) as exc:
         raise CLIError(str(exc)) from None
 
+    from diffuse_fsi.drivers.run import NonFiniteStateError, run
     from diffuse_fsi.io.checkpoint import CheckpointError
-    from diffuse_fsi.runner import NonFiniteStateError, run
     from diffuse_fsi.scheme import SubIterationError
 
     try:
@@ -207,7 +205,7 @@ def _cmd_study(args: argparse.Namespace) -> int:
             scale.append((key.strip(), float(c)))
         except ValueError:
             raise CLIError(f"--scale {text!r}: expected KEY=number") from None
-    from diffuse_fsi.study import eps_overrides, format_table, holds_study, run_study
+    from diffuse_fsi.drivers.study import eps_overrides, format_table, holds_study, run_study
 
     try:  # every case of the study is validated before the first is run
         cases = [load_builtin_or_file(args.case, eps_overrides(e, scale, args.set), args.preset) for e in eps_values]
@@ -229,7 +227,7 @@ def _cmd_study(args: argparse.Namespace) -> int:
 
 def _cmd_tabulate(args: argparse.Namespace) -> int:
     from diffuse_fsi.config import ConfigError
-    from diffuse_fsi.study import format_table, tabulate_runs
+    from diffuse_fsi.drivers.study import format_table, tabulate_runs
 
     try:
         table = tabulate_runs([Path(d) for d in args.dirs], Path(args.out))
@@ -254,23 +252,21 @@ def _cmd_plot(args: argparse.Namespace) -> int:
 def _cmd_convergence(args: argparse.Namespace) -> int:
     from mpi4py import MPI
 
-    from diffuse_fsi.mms import MMS_CASES
-
-    if args.case not in MMS_CASES:
-        raise CLIError(f"unknown case {args.case!r}; built-in manufactured cases: {', '.join(MMS_CASES)}")
-    levels = _parse_levels(args.levels)
+    from diffuse_fsi.cases import load_builtin_or_file
     from diffuse_fsi.config import ConfigError
-    from diffuse_fsi.mms import with_overrides
 
+    levels = _parse_levels(args.levels)
     try:
-        case = with_overrides(MMS_CASES[args.case], args.set)
+        case = load_builtin_or_file(args.case, args.set)
     except ConfigError as exc:
         raise CLIError(str(exc)) from None
-    out = Path(args.out) if args.out else Path("results") / case.name
+    if not case.manufactured.solution:
+        raise CLIError(f"{args.case}: not a manufactured case (it sets no manufactured.solution); try mms-case1")
+    out = Path(args.out) if args.out else Path("results") / case.case.name
     if (out / "convergence.json").exists() and not args.overwrite:
         raise CLIError(f"{out} already holds a convergence study: replace it with --overwrite (or choose --out)")
 
-    from diffuse_fsi.convergence import format_table, study, write_outputs
+    from diffuse_fsi.drivers.convergence import format_table, study, write_outputs
 
     comm = MPI.COMM_WORLD
     root = comm.rank == 0
@@ -278,8 +274,10 @@ def _cmd_convergence(args: argparse.Namespace) -> int:
     if root and not args.quiet:
         from tqdm import tqdm
 
-        total = sum(round(case.t_end / case.level(lv)[1]) for lv in levels)
-        bar = tqdm(total=total, desc=case.name, unit="step")
+        from diffuse_fsi.mms import level_size
+
+        total = sum(round(case.time.end / level_size(case, lv)[0]) for lv in levels)
+        bar = tqdm(total=total, desc=case.case.name, unit="step")
 
     def progress(level: int, info: object) -> None:
         if bar is not None:

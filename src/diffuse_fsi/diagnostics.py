@@ -411,3 +411,36 @@ class Diagnostics:
         if self.sharp is not None:
             out.update(self.sharp())
         return out
+
+
+# --- checks of the state after a step (collective) ---------------------------------
+
+
+def non_finite_fields(problem: Any) -> list[str]:
+    """The fields of level n holding NaN or Inf on any rank (collective)."""
+    parts = (("phi", problem.ch["n"], problem.map_phi), ("m", problem.ch["n"], problem.map_m),
+             ("B", problem.B["n"], slice(None)), ("v", problem.ns["n"], problem.map_v),
+             ("p", problem.ns["n"], problem.map_p))  # fmt: skip
+    local = np.array([not np.isfinite(f.x.array[where]).all() for _, f, where in parts], dtype=np.int32)
+    # a buffer reduction: the pickled allreduce applies max() to whole arrays (ValueError)
+    flags = np.zeros_like(local)
+    problem.comm.Allreduce(local, flags, op=MPI.MAX)
+    return [name for (name, _, _), flag in zip(parts, flags, strict=True) if flag]
+
+
+def max_speed(problem: Any) -> float:
+    """max |vⁿ| over the velocity nodes (a local spike shows here long before the
+    mean velocity notices)."""
+    v = problem.ns["n"].x.array[problem.map_v].reshape(-1, problem.dim)
+    local = float(np.sqrt((v * v).sum(axis=1)).max(initial=0.0))
+    return float(problem.comm.allreduce(local, op=MPI.MAX))
+
+
+def max_trace_B(problem: Any) -> float:
+    """max tr Bⁿ over the B nodes (tr I = d; growth in the fluid-side tail of the
+    interface, where G(φ) is small but not zero, is the high-Weissenberg signature)."""
+    B = problem.B["n"].x.array.reshape(-1, problem.B["n"].function_space.dofmap.index_map_bs)
+    d = problem.dim
+    diag = [i * (d + 1) - i * (i + 1) // 2 for i in range(d)]  # symmetric storage: row-major upper triangle
+    local = float(B[:, diag].sum(axis=1).max(initial=-np.inf)) if B.size else -np.inf
+    return float(problem.comm.allreduce(local, op=MPI.MAX))

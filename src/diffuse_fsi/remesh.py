@@ -22,7 +22,6 @@ parallel), then the mass correction (:meth:`FSIProblem.correct_mass`) restores
 
 from __future__ import annotations
 
-import dataclasses
 from typing import Any
 
 import dolfinx.fem as fem
@@ -101,27 +100,6 @@ def distance_to_points(points: np.ndarray, chunk: int = 4096, cutoff: float = np
         return out
 
     return distance
-
-
-def base_case(case: Any) -> Any:
-    """The case without its initial-interface band (the base of every remesh)."""
-    return dataclasses.replace(case, mesh=dataclasses.replace(case.mesh, band_h=0.0))
-
-
-def adapted_mesh(case: Any, points: np.ndarray, comm: MPI.Comm) -> Any:
-    """The base mesh refined to ``mesh.band_h`` within ``mesh.band_width`` of ``points``."""
-    from diffuse_fsi.cases import build_mesh
-
-    base = build_mesh(base_case(case), comm)
-    m = case.mesh
-    # the band is only as sharp as the node spacing of the points: thin them to h/2
-    pts = decimate(points, 0.5 * m.band_h)
-    # refine_band asks whether the distance is below width + h (h ≤ the base cell's
-    # diameter): beyond that, a lower bound does
-    dom = case.domain
-    h_base = np.sqrt(dom.dim) * max((u - lo) / n for lo, u, n in zip(dom.lower, dom.upper, dom.cells))
-    distance = distance_to_points(pts, cutoff=m.band_width + 1.01 * h_base)
-    return meshing.refine_band(base, distance, m.band_width, m.band_h, max_rounds=m.max_rounds)
 
 
 class _Interpolator:

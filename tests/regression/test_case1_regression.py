@@ -14,7 +14,7 @@ import pytest
 
 from diffuse_fsi.cases import builtin_case_files
 from diffuse_fsi.config import load_case
-from diffuse_fsi.runner import run
+from diffuse_fsi.drivers.run import run
 
 REGRESSION = [
     "domain.cells=[16, 16]", "mesh.boxes=[]", "mesh.band_h=0", "mesh.remesh_every=0", "physics.eps=0.07", "time.dt=5e-4", "time.end=0.01",

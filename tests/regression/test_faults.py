@@ -21,13 +21,13 @@ import numpy as np
 import pytest
 from mpi4py import MPI
 
-from diffuse_fsi import runner
 from diffuse_fsi.cases import builtin_case_files
 from diffuse_fsi.cli import main
 from diffuse_fsi.config import load_case
+from diffuse_fsi.drivers import run as runner
+from diffuse_fsi.drivers.run import NonFiniteStateError, run
 from diffuse_fsi.io.checkpoint import CheckpointError, CheckpointStore
 from diffuse_fsi.io.rundir import RunDirectoryError, RunLock
-from diffuse_fsi.runner import NonFiniteStateError, run
 
 ROOT = Path(__file__).resolve().parents[2]
 SETS = [
@@ -43,7 +43,7 @@ from mpi4py import MPI
 from diffuse_fsi.cases import builtin_case_files
 from diffuse_fsi.config import load_case
 from diffuse_fsi.io import checkpoint
-from diffuse_fsi.runner import run
+from diffuse_fsi.drivers.run import run
 SETS, OUT, RESTART, OVERWRITE, KILL_AT_WRITE = {args!r}
 if KILL_AT_WRITE:
     write, count = checkpoint._write_file, [0]

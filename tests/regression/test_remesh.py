@@ -16,9 +16,9 @@ import ufl
 from mpi4py import MPI
 
 from diffuse_fsi import remesh
-from diffuse_fsi.cases import build_problem, builtin_case_files
+from diffuse_fsi.cases import adapted_mesh, build_problem, builtin_case_files
 from diffuse_fsi.config import ConfigError, load_case
-from diffuse_fsi.runner import run
+from diffuse_fsi.drivers.run import run
 
 REMESH = [
     "domain.cells=[12, 12]", "mesh.boxes=[]", "physics.eps=0.05", "mesh.band_h=0.03", "mesh.band_width=0.15",
@@ -60,7 +60,7 @@ def test_transfer_keeps_mass_and_smooth_fields():
         old.ch[key].x.array[old.map_phi] = f.x.array
     old.mass_target = old.mass()
     points = remesh.interface_points(build_problem(case, comm)) + np.array([0.0, -0.1, 0.0])
-    new = build_problem(case, comm, msh=remesh.adapted_mesh(case, points, comm))
+    new = build_problem(case, comm, msh=adapted_mesh(case, points, comm))
     n_old = old.mesh.topology.index_map(2).size_global
     n_new = new.mesh.topology.index_map(2).size_global
     assert n_new != n_old
@@ -149,7 +149,7 @@ import csv, json
 from mpi4py import MPI
 from diffuse_fsi.cases import builtin_case_files
 from diffuse_fsi.config import load_case
-from diffuse_fsi.runner import run
+from diffuse_fsi.drivers.run import run
 case = load_case(builtin_case_files()["falling-ball-case1"], SETS)
 run(case, OUT, end_time=0.0006, quiet=True)
 run(case, OUT, restart=True, quiet=True)
@@ -182,7 +182,7 @@ import csv, json
 from mpi4py import MPI
 from diffuse_fsi.cases import builtin_case_files
 from diffuse_fsi.config import load_case
-from diffuse_fsi.runner import run
+from diffuse_fsi.drivers.run import run
 case = load_case(builtin_case_files()["falling-ball-case1"], SETS)
 run(case, OUT, restart=RESTART, end_time=END, quiet=True)
 if MPI.COMM_WORLD.rank == 0:
@@ -256,13 +256,13 @@ def test_remesh_frees_the_old_problem():
     """The runner's remesh destroys the old problem's matrices, factors and KSPs at
     once: left to the garbage collector they piled up at +0.8 GB per rank per remesh
     at the paper's resolution."""
-    from diffuse_fsi.runner import _remesh
+    from diffuse_fsi.cases import rebuild_on_interface
     from diffuse_fsi.timing import PhaseTimer
 
     case = _case()
     old = build_problem(case, MPI.COMM_WORLD)
     solvers = [*old.solvers(), old.proj_solver]
-    new, entry = _remesh(case, old, MPI.COMM_WORLD, PhaseTimer())
+    new, entry = rebuild_on_interface(case, old, MPI.COMM_WORLD, PhaseTimer())
     assert entry["cells"] > 0 and new is not old
     assert all(s.ksp.handle == 0 and s.A.handle == 0 and s.b.handle == 0 for s in solvers)
     assert all(s.ksp.handle != 0 for s in new.solvers())

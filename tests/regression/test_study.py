@@ -9,7 +9,7 @@ import sys
 
 import pytest
 
-from diffuse_fsi.study import contact_metrics
+from diffuse_fsi.drivers.study import contact_metrics
 
 
 def _rows(ts, ys, gaps, vys=None):

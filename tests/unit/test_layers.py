@@ -18,7 +18,7 @@ LAYERS: list[tuple[str, tuple[str, ...]]] = [
     ("the case schema", ("config",)),
     ("weak forms, linear algebra, meshes", ("forms", "linalg", "mesh")),
     ("the scheme (Algorithm 1)", ("scheme",)),
-    ("the discrete problem", ("problem", "monolithic", "probes", "remesh", "sharp")),
+    ("the discrete problem", ("problem", "monolithic", "probes", "remesh", "sharp", "solutions")),
     ("case building, diagnostics", ("cases", "diagnostics", "mms")),
     ("input and output", ("io",)),
     ("drivers", ("drivers", "validation")),

@@ -83,7 +83,7 @@ def test_iterative_solver_path_matches_direct_on_the_3d_sphere(tmp_path, velocit
 
     from diffuse_fsi.cases import builtin_case_files
     from diffuse_fsi.config import load_case
-    from diffuse_fsi.runner import run
+    from diffuse_fsi.drivers.run import run
 
     path = builtin_case_files()["falling-sphere-3d"]
     data = tomllib.loads(path.read_text())
@@ -116,7 +116,7 @@ from mpi4py import MPI
 import csv, json
 from diffuse_fsi.cases import builtin_case_files
 from diffuse_fsi.config import load_case
-from diffuse_fsi.runner import run
+from diffuse_fsi.drivers.run import run
 case = load_case(builtin_case_files()["falling-sphere-3d"], ["output.figures=false"], preset="tiny")
 run(case, OUT, quiet=True)
 if MPI.COMM_WORLD.rank == 0:
@@ -132,7 +132,7 @@ def test_iterative_3d_sphere_on_two_ranks_matches_serial_direct(tmp_path, mpi_ru
 
     from diffuse_fsi.cases import builtin_case_files
     from diffuse_fsi.config import load_case
-    from diffuse_fsi.runner import run
+    from diffuse_fsi.drivers.run import run
 
     lu = '{pc_type="lu", ksp_type="preonly"}'
     direct = load_case(builtin_case_files()["falling-sphere-3d"], ["output.figures=false"]

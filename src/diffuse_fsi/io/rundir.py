@@ -9,12 +9,14 @@
   on ``DIR/.lock`` (``fcntl.flock``: the kernel releases it when the process ends,
   however it ends); a second process is refused, naming the holder. The lock file
   of a process that died stays behind and is recognised as stale: its lock is free.
+- :class:`Stopper`: a ``DIR/STOP`` file or SIGINT ends the run after the current step.
 """
 
 from __future__ import annotations
 
 import fcntl
 import os
+import signal
 import shutil
 import socket
 from pathlib import Path
@@ -107,3 +109,30 @@ class RunLock:
 
     def __exit__(self, *exc: Any) -> None:
         self.release()
+
+
+class Stopper:
+    """SIGINT or a STOP file ends the run after the current step. Calling it is
+    collective (every rank learns of a stop seen on any)."""
+
+    def __init__(self, out: Path, comm: MPI.Comm) -> None:
+        self.out = out
+        self.comm = comm
+        self.flag = False
+        self._old = None
+        if comm.rank == 0:
+            try:
+                self._old = signal.signal(signal.SIGINT, self._handler)
+            except ValueError:  # not in the main thread
+                self._old = None
+
+    def _handler(self, signum: int, frame: Any) -> None:
+        self.flag = True
+
+    def __call__(self) -> bool:
+        local = self.flag or (self.out / "STOP").exists()
+        return bool(self.comm.allreduce(local, op=MPI.LOR))
+
+    def restore(self) -> None:
+        if self._old is not None:
+            signal.signal(signal.SIGINT, self._old)

@@ -4,7 +4,7 @@ else) scaled with ε, and the contact quantities tabulated (docs/validation/exam
     diffuse-fsi study falling-ball-case1 --eps 0.02,0.01,0.005 \\
         --scale mesh.band_h=1.0 --scale mesh.band_width=6.0 --end-time 0.1 --out results/eps-study
 
-For each ε the case is run (``runner.run``) into ``OUT/eps_<ε>/`` with
+For each ε the case is run (``drivers.run.run``) into ``OUT/eps_<ε>/`` with
 ``physics.eps = ε`` and each ``--scale KEY=c`` setting ``KEY = c·ε``; then
 ``OUT/study.csv`` / ``study.json`` tabulate, per ε (see :func:`contact_metrics`):
 first contact time, lowest centroid height, rebound height, final position, ∫φ drift,
@@ -109,7 +109,7 @@ def run_study(
     from mpi4py import MPI
 
     from diffuse_fsi.cases import load_builtin_or_file
-    from diffuse_fsi.runner import run
+    from diffuse_fsi.drivers.run import run
     from diffuse_fsi.scheme import SubIterationError
 
     comm = comm if comm is not None else MPI.COMM_WORLD

@@ -5,19 +5,19 @@ from __future__ import annotations
 
 import csv
 import json
-from dataclasses import asdict
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
 from mpi4py import MPI
 
-from diffuse_fsi.mms import MMS_CASES, LevelResult, MMSCase, observed_rates, run_level
+from diffuse_fsi.config import Case, dump_toml, to_dict
+from diffuse_fsi.mms import LevelResult, observed_rates, run_level
 
 ERROR_KEYS = ("e_v", "e_B", "e_phi")
 
 
 def study(
-    case: MMSCase,
+    case: Case,
     levels: Sequence[int],
     comm: MPI.Comm = MPI.COMM_WORLD,
     progress: Callable[[int, Any], None] | None = None,
@@ -28,9 +28,9 @@ def study(
     return results, rates
 
 
-def format_table(case: MMSCase, results: list[LevelResult], rates: dict[str, list[float]]) -> str:
+def format_table(case: Case, results: list[LevelResult], rates: dict[str, list[float]]) -> str:
     head = f"{'level':>5} {'dt':>9} {'h':>9} {'e_v':>10} {'rate':>5} {'e_B':>10} {'rate':>5} {'e_phi':>10} {'rate':>5} {'subit':>6}"
-    lines = [f"case {case.name}: {case.description}", head]
+    lines = [f"case {case.case.name}: {case.case.description}", head]
     for i, r in enumerate(results):
         cols = [f"{r.level:>5d} {r.dt:>9.4g} {r.h:>9.4g}"]
         for key in ERROR_KEYS:
@@ -44,13 +44,13 @@ def format_table(case: MMSCase, results: list[LevelResult], rates: dict[str, lis
     return "\n".join(lines)
 
 
-def write_outputs(out: Path, case: MMSCase, results: list[LevelResult], rates: dict[str, list[float]]) -> None:
+def write_outputs(out: Path, case: Case, results: list[LevelResult], rates: dict[str, list[float]]) -> None:
     """convergence.json, norms.csv, timings, the resolved case, and the two figures (rank 0)."""
     from diffuse_fsi.io.figures import plot_convergence, plot_norms
 
     out.mkdir(parents=True, exist_ok=True)
     data = {
-        "case": case.name,
+        "case": case.case.name,
         "levels": [r.summary() for r in results],
         "rates": rates,
         "details": [
@@ -58,9 +58,10 @@ def write_outputs(out: Path, case: MMSCase, results: list[LevelResult], rates: d
              "timings_s": r.timings}
             for r in results
         ],
-        "resolved_case": _case_dict(case),
+        "resolved_case": to_dict(case),
     }  # fmt: skip
     (out / "convergence.json").write_text(json.dumps(data, indent=2))
+    (out / "case.toml").write_text(dump_toml(case))  # level 0; level i divides h, dt, eps by 2^i
     keys = ["level", "t", "subiterations", "grad_v_Linf", "Dt_phi_Linf", "phi_W14_pow4"]
     with open(out / "norms.csv", "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=keys)
@@ -72,10 +73,4 @@ def write_outputs(out: Path, case: MMSCase, results: list[LevelResult], rates: d
     plot_norms(out)
 
 
-def _case_dict(case: MMSCase) -> dict[str, Any]:
-    d = asdict(case)
-    d["physics"]["body_force"] = list(case.physics.body_force)
-    return d
-
-
-__all__ = ["MMS_CASES", "study", "format_table", "write_outputs"]
+__all__ = ["study", "format_table", "write_outputs"]
