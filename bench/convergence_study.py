@@ -16,7 +16,8 @@ from collections import defaultdict
 
 from mpi4py import MPI
 
-from diffuse_fsi.mms import MMS_CASES, run_level
+from diffuse_fsi import load_case
+from diffuse_fsi.mms import run_level
 
 
 def main() -> None:
@@ -28,7 +29,8 @@ def main() -> None:
     comm = MPI.COMM_WORLD
     out: dict = {"ranks": comm.size, "cases": {}}
     t_all = time.perf_counter()
-    for name, case in MMS_CASES.items():
+    for name in ("mms-case1", "mms-case2"):
+        case = load_case(name)
         t0 = time.perf_counter()
         phases: dict[str, dict[str, float]] = defaultdict(lambda: defaultdict(float))
         per_level = []

@@ -17,7 +17,8 @@ from pathlib import Path
 
 from mpi4py import MPI
 
-from diffuse_fsi.mms import MMS_CASES, build_problem, relative_errors
+from diffuse_fsi import load_case
+from diffuse_fsi.mms import build_level_problem, relative_errors
 from diffuse_fsi.monolithic import MonolithicProblem
 from diffuse_fsi.scheme import time_steps
 from diffuse_fsi.timing import PhaseTimer
@@ -25,12 +26,12 @@ from diffuse_fsi.timing import PhaseTimer
 
 def run(case, level: int, scheme: str) -> dict:
     timer = PhaseTimer()
-    problem, dt = build_problem(case, level, MPI.COMM_WORLD, timer=timer)
+    problem, dt = build_level_problem(case, level, MPI.COMM_WORLD, timer=timer)
     driver = MonolithicProblem(problem) if scheme == "monolithic" else problem
     timer.reset()
     steps, sweeps = 0, 0
     t0 = time.perf_counter()
-    for info in time_steps(driver, dt=dt, t_end=case.t_end, control=case.control):
+    for info in time_steps(driver, dt=dt, t_end=case.time.end, control=case.subiterations):
         steps += 1
         sweeps += info.subiterations
     wall = time.perf_counter() - t0
@@ -50,11 +51,11 @@ def run(case, level: int, scheme: str) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--case", default="mms-case1", choices=sorted(MMS_CASES))
+    ap.add_argument("--case", default="mms-case1", help="a manufactured case (mms-case1, mms-case2, a .toml)")
     ap.add_argument("--level", type=int, default=3)
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
-    case = MMS_CASES[args.case]
+    case = load_case(args.case)
     part = run(case, args.level, "partitioned")
     mono = run(case, args.level, "monolithic")
     rel = {k: abs(mono["errors"][k] - part["errors"][k]) / part["errors"][k] for k in part["errors"]}

@@ -32,15 +32,14 @@ from diffuse_fsi.timing import PhaseTimer
 def build(args: argparse.Namespace, timer: PhaseTimer):
     """(problem, dt, control, description) of a run case or a manufactured level."""
     comm = MPI.COMM_WORLD
-    if args.case.startswith("mms-"):
-        from diffuse_fsi.mms import MMS_CASES, build_problem, with_overrides
-
-        case = with_overrides(MMS_CASES[args.case], args.set)
-        problem, dt = build_problem(case, args.level, comm, timer=timer)
-        return problem, dt, case.control, f"{args.case} level {args.level}"
     from diffuse_fsi.cases import build_problem, load_builtin_or_file
 
     case = load_builtin_or_file(args.case, args.set, args.preset)
+    if case.manufactured.solution:
+        from diffuse_fsi.mms import build_level_problem
+
+        problem, dt = build_level_problem(case, args.level, comm, timer=timer)
+        return problem, dt, case.subiterations, f"{args.case} level {args.level}"
     problem = build_problem(case, comm, timer=timer)
     return problem, case.time.dt, case.subiterations, f"{args.case} preset {args.preset}"
 

@@ -154,6 +154,20 @@ class Numerics:
     scheme: str = "partitioned"
 
 
+#: the exact solutions a case can name (diffuse_fsi.solutions.SOLUTIONS, checked by a test)
+MANUFACTURED_SOLUTIONS: tuple[str, ...] = ("example1",)
+
+
+@dataclass(frozen=True)
+class Manufactured:
+    """``solution``: the name of an exact solution (:mod:`diffuse_fsi.solutions`;
+    ``"example1"``: the paper's Example 1), or "" (none). A manufactured case adds the
+    forcing that makes it exact, takes v = v_ref on every wall and the exact fields
+    as initial data; ``diffuse-fsi convergence`` refines it level by level."""
+
+    solution: str = ""
+
+
 @dataclass(frozen=True)
 class Solvers:
     """PETSc options per sub-problem (strings, numbers or booleans)."""
@@ -182,6 +196,7 @@ class Case:
     subiterations: SubIterationControl = field(default_factory=SubIterationControl)
     discretisation: Discretisation = field(default_factory=Discretisation)
     numerics: Numerics = field(default_factory=Numerics)
+    manufactured: Manufactured = field(default_factory=Manufactured)
     stabilisation: Stabilisation = field(default_factory=Stabilisation)
     output: Output = field(default_factory=Output)
     solvers: Solvers = field(default_factory=Solvers)
@@ -413,7 +428,26 @@ def validate(case: Case) -> Case:
         raise ConfigError("output.fields_every and output.checkpoint_every must be >= 0 (0: off)")
     for table in ("cahn_hilliard", "elastic_tensor", "navier_stokes"):
         check_solver_options(table, getattr(case.solvers, table))
+    _check_manufactured(case)
     return case
+
+
+def _check_manufactured(case: Case) -> None:
+    name = case.manufactured.solution
+    if not name:
+        return
+    if name not in MANUFACTURED_SOLUTIONS:
+        raise ConfigError(
+            f"manufactured.solution: unknown solution {name!r}; known: {', '.join(MANUFACTURED_SOLUTIONS)}"
+        )
+    if case.domain.dim != 2:
+        raise ConfigError(f"manufactured.solution = {name!r} is written for 2D domains")
+    if case.bodies or case.initial.phi:
+        raise ConfigError("manufactured.solution: the initial data are the exact fields; remove [[bodies]] and initial.phi")
+    if case.boundary:
+        raise ConfigError("manufactured.solution: every wall takes v = v_ref; remove the [boundary.*] tables")
+    if case.mesh.remesh_every:
+        raise ConfigError("manufactured.solution: mesh.remesh_every must be 0")
 
 
 # --- data, not code ----------------------------------------------------------------

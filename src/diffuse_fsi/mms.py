@@ -1,95 +1,57 @@
-"""Example 1 of the paper (§5.1): convergence by manufactured solutions
-(docs/validation/example1.md).
+"""Manufactured-solution convergence studies (the paper's Example 1;
+docs/validation/example1.md) of any case with ``[manufactured] solution``.
 
-The exact fields are written once, as UFL expressions of x and t; the forcing of
-(m1), (m3)–(m4) and (m5) is the residual of the *same* weak forms the solver
-discretises, evaluated on them (see :class:`diffuse_fsi.problem.FSIProblem`),
-so no hand-derived formula can drift out of sync.
+Level i of a case divides its cell size, ``time.dt`` and ``physics.eps`` by 2^i
+(the paper: 5·2^i cells a side, Δt = 0.2/2^i, ε = 4Δx): :func:`level_case`. Each
+level is built by the one case builder (:func:`diffuse_fsi.cases.build_problem`),
+run to ``time.end`` with the scheme's generator, and measured against the exact
+solution (:func:`relative_errors`) and the norms the analysis assumes bounded
+(:class:`AnalysisNorms`).
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
-from typing import Any, Iterator, Sequence
+from dataclasses import dataclass, replace
+from typing import Any, Iterator
 
 import dolfinx.fem as fem
 import numpy as np
 import ufl
-from dolfinx import mesh as dmesh
 from mpi4py import MPI
 
-from diffuse_fsi.parameters import Discretisation, Physics, Stabilisation, SubIterationControl
-from diffuse_fsi.problem import ExactSolution, FSIProblem, VelocityDirichlet
+from diffuse_fsi.cases import build_problem
+from diffuse_fsi.config import Case
+from diffuse_fsi.problem import FSIProblem
 from diffuse_fsi.scheme import StepInfo, time_steps
 from diffuse_fsi.timing import PhaseTimer
 
 
-def v_ref(x: Any, t: Any) -> Any:
-    """v_ref = 0.2 sin(πt) [sin(πx) cos(πy), −cos(πx) sin(πy)] (divergence free)."""
-    pi = math.pi
-    return 0.2 * ufl.sin(pi * t) * ufl.as_vector(
-        [ufl.sin(pi * x[0]) * ufl.cos(pi * x[1]), -ufl.cos(pi * x[0]) * ufl.sin(pi * x[1])]
+def level_case(case: Case, level: int) -> Case:
+    """``case`` at refinement ``level``: cells × 2^level, Δt and ε / 2^level."""
+    k = 2**level
+    return replace(
+        case,
+        domain=replace(case.domain, cells=tuple(n * k for n in case.domain.cells)),
+        time=replace(case.time, dt=case.time.dt / k),
+        physics=replace(case.physics, eps=case.physics.eps / k),
     )
 
 
-def B_ref(x: Any, t: Any) -> Any:
-    """B_ref = 1e−5 sin(πt) (x+10)² (y+10)² [[1, 6], [6, 5]]."""
-    s = 1e-5 * ufl.sin(math.pi * t) * (x[0] + 10.0) ** 2 * (x[1] + 10.0) ** 2
-    return s * ufl.as_matrix([[1.0, 6.0], [6.0, 5.0]])
+def level_size(case: Case, level: int) -> tuple[float, float]:
+    """(Δt, h) of ``level``: h is the cell size along x."""
+    c = level_case(case, level)
+    return c.time.dt, (c.domain.upper[0] - c.domain.lower[0]) / c.domain.cells[0]
 
 
-def phi_ref(x: Any, t: Any) -> Any:
-    """φ_ref = sin(πt) cos(πx) cos(πy)."""
-    pi = math.pi
-    return ufl.sin(pi * t) * ufl.cos(pi * x[0]) * ufl.cos(pi * x[1])
-
-
-def p_ref(x: Any, t: Any) -> Any:
-    """p_ref = constant (zero, mean-zero normalisation)."""
-    return 0.0 * x[0]
-
-
-EXACT = ExactSolution(v=v_ref, p=p_ref, phi=phi_ref, B=B_ref)
-
-
-@dataclass(frozen=True)
-class MMSCase:
-    """A manufactured-solution case: the paper's Table 1 (docs/validation/example1.md,
-    "Set-up")."""
-
-    name: str
-    description: str
-    physics: Physics
-    t_end: float = 0.8
-    base_cells: int = 5  # level i: 5·2^i cells a side
-    base_dt: float = 0.2  # level i: Δt = 0.2/2^i
-    eps_over_h: float = 4.0  # ε = 4 Δx
-    diagonal: str = "right"
-    control: SubIterationControl = field(default_factory=SubIterationControl)
-    stabilisation: Stabilisation = field(default_factory=Stabilisation)
-    discretisation: Discretisation = field(default_factory=Discretisation)
-
-    def level(self, i: int) -> tuple[int, float, float]:
-        """(cells a side, Δt, h) of level i."""
-        n = self.base_cells * 2**i
-        return n, self.base_dt / 2**i, 1.0 / n
-
-
-MMS_CASES: dict[str, MMSCase] = {
-    "mms-case1": MMSCase(
-        "mms-case1",
-        "paper Example 1, Case 1: viscoelastic structure (G_F = 0.5, mu_S = 0.5), delta_stab = 0",
-        Physics(rho_F=1, rho_S=1, mu_F=1, mu_S=0.5, G_F=0.5, G_S=1, alpha_F=1, gamma=1e-4,
-                mobility=1.0, delta_stab=0.0),
-    ),  # fmt: skip
-    "mms-case2": MMSCase(
-        "mms-case2",
-        "paper Example 1, Case 2: purely elastic structure (G_F = 0, mu_S = 0), delta_stab = 1e-3",
-        Physics(rho_F=1, rho_S=1, mu_F=1, mu_S=0.0, G_F=0.0, G_S=1, alpha_F=1, gamma=1e-4,
-                mobility=1.0, delta_stab=1e-3),
-    ),  # fmt: skip
-}
+def build_level_problem(
+    case: Case, level: int, comm: MPI.Comm = MPI.COMM_WORLD, *, timer: PhaseTimer | None = None
+) -> tuple[FSIProblem, float]:
+    """The initialised problem of ``case`` at ``level`` and its Δt."""
+    if not case.manufactured.solution:
+        raise ValueError(f"case {case.case.name!r} has no [manufactured] solution")
+    c = level_case(case, level)
+    return build_problem(c, comm, timer=timer), c.time.dt
 
 
 @dataclass
@@ -117,74 +79,6 @@ class LevelResult:
             "e_phi": self.e_phi,
             "subiterations_mean": self.subiterations_mean,
         }
-
-
-def with_overrides(case: MMSCase, overrides: Sequence[str]) -> MMSCase:
-    """``case`` with ``stabilisation.KEY=VALUE`` / ``subiterations.KEY=VALUE`` /
-    ``physics.KEY=VALUE`` (e.g. ``physics.fraction``; ε is set by the level) /
-    ``discretisation.KEY=VALUE`` applied
-    (the ``--set`` of ``diffuse-fsi convergence``); bad keys raise ConfigError, bad
-    values ParameterError."""
-    import dataclasses
-
-    from diffuse_fsi.config import ConfigError, parse_override
-
-    sections = {"stabilisation": "stabilisation", "subiterations": "control", "physics": "physics",
-                "discretisation": "discretisation"}  # fmt: skip
-    changes: dict[str, dict[str, Any]] = {}
-    for text in overrides:
-        path, value = parse_override(text)
-        if len(path) != 2 or path[0] not in sections:
-            raise ConfigError(
-                f"--set {text}: only stabilisation.KEY, subiterations.KEY, physics.KEY or "
-                "discretisation.KEY apply to convergence"
-            )
-        target = getattr(case, sections[path[0]])
-        if path[1] not in {f.name for f in dataclasses.fields(target)}:
-            raise ConfigError(f"--set {text}: unknown key {path[1]!r} in {path[0]}")
-        changes.setdefault(path[0], {})[path[1]] = value
-    for section, kv in changes.items():
-        attr = sections[section]
-        case = dataclasses.replace(case, **{attr: dataclasses.replace(getattr(case, attr), **kv)})
-    return case
-
-
-def build_problem(
-    case: MMSCase,
-    level: int,
-    comm: MPI.Comm = MPI.COMM_WORLD,
-    *,
-    discretisation: Discretisation | None = None,
-    timer: PhaseTimer | None = None,
-) -> tuple[FSIProblem, float]:
-    """The FEM problem of ``case`` at refinement ``level``, initialised at t = 0
-    (with ``case.discretisation`` unless ``discretisation`` is given)."""
-    if discretisation is None:
-        discretisation = case.discretisation
-    n, dt, h = case.level(level)
-    diagonal = {
-        "right": dmesh.DiagonalType.right,
-        "left": dmesh.DiagonalType.left,
-        "crossed": dmesh.DiagonalType.crossed,
-    }[case.diagonal]
-    mesh = dmesh.create_unit_square(comm, n, n, dmesh.CellType.triangle, diagonal=diagonal)
-    physics = replace(case.physics, eps=case.eps_over_h * h)
-    tdim = mesh.topology.dim
-    mesh.topology.create_entities(tdim - 1)
-    mesh.topology.create_connectivity(tdim - 1, tdim)
-    boundary = dmesh.exterior_facet_indices(mesh.topology)
-    problem = FSIProblem(
-        mesh,
-        physics,
-        velocity_bcs=[VelocityDirichlet(boundary, v_ref)],
-        exact=EXACT,
-        discretisation=discretisation,
-        timer=timer,
-        stabilisation=case.stabilisation,
-        frozen_operators=case.control.operators == "frozen",
-    )
-    problem.set_initial_exact(0.0)
-    return problem, dt
 
 
 class AnalysisNorms:
@@ -233,13 +127,14 @@ class AnalysisNorms:
 
 
 def relative_errors(problem: FSIProblem, t: float, quadrature_degree: int = 8) -> dict[str, float]:
-    """Relative L² errors of v, B, φ at time t against the exact solution."""
+    """Relative L² errors of v, B, φ at time t against the problem's exact solution."""
+    assert problem.exact is not None
     mesh = problem.mesh
     x = ufl.SpatialCoordinate(mesh)
     tc = fem.Constant(mesh, np.float64(t))
     dx = ufl.dx(domain=mesh, metadata={"quadrature_degree": quadrature_degree})
     out = {}
-    for name, exact in (("v", v_ref), ("B", B_ref), ("phi", phi_ref)):
+    for name, exact in (("v", problem.exact.v), ("B", problem.exact.B), ("phi", problem.exact.phi)):
         uh = problem.level(name, "n")
         ue = exact(x, tc)
         err = fem.form(ufl.inner(uh - ue, uh - ue) * dx)
@@ -250,56 +145,37 @@ def relative_errors(problem: FSIProblem, t: float, quadrature_degree: int = 8) -
     return out
 
 
-def run_level(
-    case: MMSCase,
-    level: int,
-    comm: MPI.Comm = MPI.COMM_WORLD,
-    *,
-    discretisation: Discretisation | None = None,
-    progress: Any = None,
-    scheme: str = "partitioned",
-) -> LevelResult:
-    """run(level) -> errors: one level of the convergence study."""
+def run_level(case: Case, level: int, comm: MPI.Comm = MPI.COMM_WORLD, *, progress: Any = None) -> LevelResult:
+    """run(level) -> errors: one level of the convergence study (``numerics.scheme``
+    chooses Algorithm 1 or the monolithic Newton solve of the same system)."""
     timer = PhaseTimer()
-    problem, dt = build_problem(case, level, comm, discretisation=discretisation, timer=timer)
+    problem, dt = build_level_problem(case, level, comm, timer=timer)
     norms = AnalysisNorms(problem)
     mass0 = problem.mass()
     iters: list[int] = []
     statuses: dict[str, int] = {}
     series: list[dict[str, float]] = []
     driver: Any = problem
-    if scheme == "monolithic":
+    if case.numerics.scheme == "monolithic":
         from diffuse_fsi.monolithic import MonolithicProblem
 
         driver = MonolithicProblem(problem)
-    elif scheme != "partitioned":
-        raise ValueError(f"scheme must be 'partitioned' or 'monolithic', got {scheme!r}")
-    steps: Iterator[StepInfo] = time_steps(driver, dt=dt, t_end=case.t_end, control=case.control)
+    steps: Iterator[StepInfo] = time_steps(driver, dt=dt, t_end=case.time.end, control=case.subiterations)
     info = None
     for info in steps:
         iters.append(info.subiterations)
         statuses[info.status] = statuses.get(info.status, 0) + 1
-        row = {"t": info.t, "subiterations": info.subiterations, **norms(info.dt)}
-        series.append(row)
+        series.append({"t": info.t, "subiterations": info.subiterations, **norms(info.dt)})
         if progress is not None:
             progress(level, info)
     assert info is not None
     errors = relative_errors(problem, info.t)
-    n, dt, h = case.level(level)
+    dt, h = level_size(case, level)
     return LevelResult(
-        level=level,
-        dt=dt,
-        h=h,
-        e_v=errors["e_v"],
-        e_B=errors["e_B"],
-        e_phi=errors["e_phi"],
-        subiterations_mean=float(np.mean(iters)),
-        steps=len(iters),
-        statuses=statuses,
-        norms=series,
-        mass_drift=problem.mass() - mass0,
-        timings=timer.as_dict(),
-    )
+        level=level, dt=dt, h=h, e_v=errors["e_v"], e_B=errors["e_B"], e_phi=errors["e_phi"],
+        subiterations_mean=float(np.mean(iters)), steps=len(iters), statuses=statuses, norms=series,
+        mass_drift=problem.mass() - mass0, timings=timer.as_dict(),
+    )  # fmt: skip
 
 
 def observed_rates(results: list[LevelResult], key: str) -> list[float]:

@@ -11,8 +11,11 @@ from __future__ import annotations
 import pytest
 from mpi4py import MPI
 
-from diffuse_fsi.mms import MMS_CASES, observed_rates, run_level
+from diffuse_fsi import load_case
+from diffuse_fsi.mms import observed_rates, run_level
 
+#: the paper's two cases, as shipped case files (``[manufactured] solution = "example1"``)
+MMS_CASES = {name: load_case(name) for name in ("mms-case1", "mms-case2")}
 LEVELS = (0, 1, 2)
 KEYS = ("e_v", "e_B", "e_phi")
 
@@ -50,9 +53,7 @@ def test_capped_quadrature_keeps_the_errors(serial_results):
     """discretisation.quadrature_degree = 4 (the 2p rule of P2; UFL estimates 5-8
     for these integrands): the level-1 and -2 errors of Case 1 move by < 1e-4
     relative (measured levels 1-3: ≤ 6e-6; the step's assembly is 17 % cheaper)."""
-    from diffuse_fsi.mms import with_overrides
-
-    case = with_overrides(MMS_CASES["mms-case1"], ["discretisation.quadrature_degree=4"])
+    case = load_case("mms-case1", ["discretisation.quadrature_degree=4"])
     assert case.discretisation.quadrature_degree == 4
     for lv in (1, 2):
         capped = run_level(case, lv, MPI.COMM_SELF)
@@ -64,8 +65,9 @@ def test_capped_quadrature_keeps_the_errors(serial_results):
 MPI_CODE = """
 import json
 from mpi4py import MPI
-from diffuse_fsi.mms import MMS_CASES, run_level
-out = {name: [run_level(case, lv).summary() for lv in LEVELS] for name, case in MMS_CASES.items()}
+from diffuse_fsi import load_case
+from diffuse_fsi.mms import run_level
+out = {name: [run_level(load_case(name), lv).summary() for lv in LEVELS] for name in ("mms-case1", "mms-case2")}
 if MPI.COMM_WORLD.rank == 0:
     print(json.dumps(out))
 """
@@ -142,7 +144,7 @@ def test_frozen_operators_reach_the_same_fixed_point(serial_results, name):
     with the plain scheme's; measured: to ≤ 6e-10 relative on levels 1–3 with the
     same mean sweep counts, at 2.7× less cost per step at level 2 (bench/step_cost.py)."""
     case = MMS_CASES[name]
-    case = replace(case, control=replace(case.control, operators="frozen"))
+    case = replace(case, subiterations=replace(case.subiterations, operators="frozen"))
     for lv, plain in zip(LEVELS, serial_results[name]):
         r = run_level(case, lv, MPI.COMM_SELF)
         assert r.statuses == {"converged": r.steps}, r.statuses
@@ -156,14 +158,14 @@ def test_exact_sweeps_of_some_subproblems_keep_the_others_frozen():
     ``exact_subproblems``): Navier–Stokes is assembled and factorised at every sweep,
     Cahn–Hilliard and B keep the factors of the step's first sweep; the step converges
     to the same fixed point as with every operator exact."""
-    from diffuse_fsi.mms import build_problem
+    from diffuse_fsi.mms import build_level_problem
     from diffuse_fsi.scheme import fixed_point
 
     base = MMS_CASES["mms-case1"]
-    control = replace(base.control, operators="frozen", refresh_ratio=0.0)
+    control = replace(base.subiterations, operators="frozen", refresh_ratio=0.0)
     results = {}
     for exact in (["navier_stokes"], None):
-        problem, dt = build_problem(replace(base, control=control), 0, MPI.COMM_SELF)
+        problem, dt = build_level_problem(replace(base, subiterations=control), 0, MPI.COMM_SELF)
         problem.prepare_step(0.0, dt)
         problem.use_frozen_operators(False, exact)
         result = fixed_point(problem, control)
@@ -178,3 +180,23 @@ def test_exact_sweeps_of_some_subproblems_keep_the_others_frozen():
         results[repr(exact)] = problem.ns["new"].x.array.copy()
     a, b = results.values()
     assert abs(a - b).max() <= 1e-6 * abs(b).max()
+
+
+def test_one_path_from_a_manufactured_case_to_its_levels():
+    """Example 1 is case data: the shipped files name the exact solution, every key of
+    the case reaches the level problems (here the increment floor and the mesh), and
+    the names a case may use are the solutions that exist."""
+    from diffuse_fsi.config import MANUFACTURED_SOLUTIONS, ConfigError
+    from diffuse_fsi.mms import build_level_problem, level_case
+    from diffuse_fsi.solutions import SOLUTIONS
+
+    assert set(MANUFACTURED_SOLUTIONS) == set(SOLUTIONS)
+    case = load_case("mms-case1", ["subiterations.increment_floor=1e-3"])
+    lv2 = level_case(case, 2)
+    assert (lv2.domain.cells, lv2.time.dt, lv2.physics.eps) == ((20, 20), 0.05, 0.2)
+    problem, dt = build_level_problem(case, 1, MPI.COMM_SELF)
+    assert (dt, problem.increment_floor, problem.mesh.topology.index_map(2).size_global) == (0.1, 1e-3, 200)
+    with pytest.raises(ConfigError, match="manufactured.solution: unknown solution 'example9'"):
+        load_case("mms-case1", ["manufactured.solution=example9"])
+    with pytest.raises(ConfigError, match="every wall takes v = v_ref"):
+        load_case("mms-case1", ["boundary.top.velocity=[1.0, 0.0]"])

@@ -10,14 +10,14 @@ from mpi4py import MPI
 
 from diffuse_fsi.config import ConfigError, load_case
 from diffuse_fsi.cases import builtin_case_files
-from diffuse_fsi.mms import MMS_CASES, run_level
+from diffuse_fsi.mms import run_level
 
 
-@pytest.mark.parametrize("name", sorted(MMS_CASES))
+@pytest.mark.parametrize("name", ["mms-case1", "mms-case2"])
 def test_monolithic_matches_partitioned_errors(name):
-    case = MMS_CASES[name]
+    case = load_case(builtin_case_files()[name])
     part = run_level(case, 1, MPI.COMM_SELF)
-    mono = run_level(case, 1, MPI.COMM_SELF, scheme="monolithic")
+    mono = run_level(load_case(builtin_case_files()[name], ["numerics.scheme=monolithic"]), 1, MPI.COMM_SELF)
     for key in ("e_v", "e_B", "e_phi"):
         a, b = getattr(part, key), getattr(mono, key)
         assert b == pytest.approx(a, rel=1e-6), key
