@@ -283,3 +283,15 @@ def test_dt_limit_caps_the_step_without_changing_the_state():
     assert attempt.dt == 0.03
     # the cap did not become the controller's Δt: the count goes on and 0.05 doubles
     assert ctl.state == ControllerState(0.1, 0, 0, 0, True)
+
+
+def test_without_growth_a_restart_starts_at_the_nominal_dt():
+    """grow_after = 0 returns to the nominal Δt after a cut; a controller built from a
+    state whose next_dt is smaller (a checkpoint of a run with growth on) starts there
+    too, as the uninterrupted run would."""
+    ctl = StepController(CUTS, 0.1, ControllerState(next_dt=0.025, easy_steps=2))
+    assert ctl.next_dt() == 0.1
+    assert [a.dt for a in step(ctl, DIVERGED)] == [0.1, 0.05]
+    assert ctl.next_dt() == 0.1 and ctl.state.next_dt == 0.1
+    grow = SubIterationControl(cut_steps=True, max_cuts=3, grow_after=2)
+    assert StepController(grow, 0.1, ControllerState(next_dt=0.025)).next_dt() == 0.025

@@ -137,7 +137,10 @@ class StepController:
         self.control = control
         self.dt_nominal = dt_nominal
         self.exact_fallback = control.operators == "frozen" if exact_fallback is None else exact_fallback
-        self._dt = dt_nominal if state.next_dt is None else min(state.next_dt, dt_nominal)
+        # with grow_after = 0 every step starts at the nominal Δt, whatever the state says
+        # (a checkpoint of a run that had growth on): as the uninterrupted run does
+        keep = state.next_dt is not None and control.grow_after > 0
+        self._dt = min(state.next_dt, dt_nominal) if keep else dt_nominal
         self._easy = state.easy_steps
         self._streak = state.exact_streak
         self._backoff = state.grow_backoff
