@@ -24,7 +24,6 @@ from diffuse_fsi import mesh as meshing
 from diffuse_fsi import remesh
 from diffuse_fsi.config import Case, ConfigError, load_case, velocity_value
 from diffuse_fsi.expressions import Expression, to_ufl
-from diffuse_fsi.parameters import SolverOptions
 from diffuse_fsi.problem import FSIProblem, InitialData, PhaseDirichlet, VelocityDirichlet
 
 
@@ -178,11 +177,9 @@ def build_problem(case: Case, comm: MPI.Comm = MPI.COMM_WORLD, msh: Any = None, 
 
 def _numerics(case: Case) -> dict[str, Any]:
     """The FSIProblem arguments every case sets the same way."""
-    s = case.solvers
     return {
         "discretisation": case.discretisation,
-        "solver_options": SolverOptions(cahn_hilliard=dict(s.cahn_hilliard), elastic_tensor=dict(s.elastic_tensor),
-                                        navier_stokes=dict(s.navier_stokes)),
+        "solver_options": case.solvers,
         "stabilisation": case.stabilisation,
         "frozen_operators": case.subiterations.operators == "frozen",
     }  # fmt: skip

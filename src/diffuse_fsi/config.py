@@ -30,6 +30,7 @@ from diffuse_fsi.parameters import (
     Discretisation,
     ParameterError,
     Physics,
+    SolverOptions,
     Stabilisation,
     SubIterationControl,
 )
@@ -169,15 +170,6 @@ class Manufactured:
 
 
 @dataclass(frozen=True)
-class Solvers:
-    """PETSc options per sub-problem (strings, numbers or booleans)."""
-
-    cahn_hilliard: dict[str, Any] = field(default_factory=dict)
-    elastic_tensor: dict[str, Any] = field(default_factory=dict)
-    navier_stokes: dict[str, Any] = field(default_factory=dict)
-
-
-@dataclass(frozen=True)
 class Case:
     """A whole case, one field per TOML table (``[case]``, ``[domain]``, ``[mesh]``,
     ``[[bodies]]``, ``[initial]``, ``[physics]``, ``[boundary.WALL]``, ``[time]``,
@@ -199,7 +191,7 @@ class Case:
     manufactured: Manufactured = field(default_factory=Manufactured)
     stabilisation: Stabilisation = field(default_factory=Stabilisation)
     output: Output = field(default_factory=Output)
-    solvers: Solvers = field(default_factory=Solvers)
+    solvers: SolverOptions = field(default_factory=SolverOptions)
     presets: dict[str, dict[str, Any]] = field(default_factory=dict)
 
 
@@ -426,8 +418,8 @@ def validate(case: Case) -> Case:
     o = case.output
     if o.fields_every < 0 or o.checkpoint_every < 0:
         raise ConfigError("output.fields_every and output.checkpoint_every must be >= 0 (0: off)")
-    for table in ("cahn_hilliard", "elastic_tensor", "navier_stokes"):
-        check_solver_options(table, getattr(case.solvers, table))
+    for f in dataclasses.fields(SolverOptions):
+        check_solver_options(f.name, getattr(case.solvers, f.name))
     _check_manufactured(case)
     return case
 

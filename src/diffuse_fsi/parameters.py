@@ -298,7 +298,9 @@ class SubIterationControl:
 
 @dataclass(frozen=True)
 class SolverOptions:
-    """PETSc options per sub-problem (merged over the MUMPS defaults)."""
+    """PETSc options per linear solve (the case's ``[solvers.*]`` tables): the three
+    sub-problems (merged over the MUMPS defaults) and the ρ-weighted projection of the
+    extrapolated velocity (CG with Jacobi by default)."""
 
     cahn_hilliard: dict[str, Any] = field(default_factory=dict)
     elastic_tensor: dict[str, Any] = field(default_factory=dict)
