@@ -29,6 +29,7 @@ nav:
       - "Example 2: the falling ball": validation/example2.md
       - Lid-driven cavity: validation/cavity.md
   - Performance: performance.md
+  - Architecture: architecture.md
   - Python API: api.md
 
 # every broken link or anchor is an error under --strict

@@ -24,17 +24,18 @@ afterwards) are imposed as Dirichlet conditions.
 from __future__ import annotations
 
 import math
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import basix.ufl
 import dolfinx.fem as fem
 import dolfinx.fem.petsc as fem_petsc
 import numpy as np
 import ufl
-from mpi4py import MPI
 
 from diffuse_fsi.forms import cahn_hilliard_residual, elastic_tensor_residual, navier_stokes_residual
 from diffuse_fsi.problem import FSIProblem
+from diffuse_fsi.problem import manufactured as mf
 
 SNES_OPTIONS = {
     "snes_type": "newtonls",
@@ -101,22 +102,14 @@ class MonolithicProblem:
             body_force=problem.body_force, dx=dx,
         )  # fmt: skip
         if problem.exact is not None:
-            ex = problem._exact_fields()
+            ex = problem.exact_fields()
             dxq = ufl.dx(domain=msh, metadata={"quadrature_degree": 8})
-            f = cahn_hilliard_residual(
-                ex["phi"], ex["m"], psi, kappa, phi_t=ex["phi_t"], v=ex["v"], phi_lagged=ex["phi"], materials=mat,
-                gamma=problem.gamma, eps=problem.eps, dx=dxq,
-            )  # fmt: skip
+            consts = dict(materials=mat, gamma=problem.gamma, eps=problem.eps)
+            f = mf.cahn_hilliard_forcing(ex, psi, kappa, **consts, trace_term=False, dx=dxq)
             if elastic:
-                f += elastic_tensor_residual(
-                    ex["B"], A, B_t=ex["B_t"], v=ex["v"], phi=ex["phi"], materials=mat,
-                    delta_stab=problem.delta_stab, dx=dxq,
-                )  # fmt: skip
-            f += navier_stokes_residual(
-                ex["v"], ex["p"], z, q, rho_v_t=ex["rho_v_t"], v_conv=ex["v"], phi=ex["phi"], m=ex["m"],
-                B=ex["B"] if elastic else ufl.Identity(d), materials=mat, gamma=problem.gamma,
-                eps=problem.eps, body_force=problem.body_force, dx=dxq,
-            )  # fmt: skip
+                f += mf.elastic_tensor_forcing(ex, A, materials=mat, delta_stab=problem.delta_stab, dx=dxq)
+            bf = problem.body_force
+            f += mf.navier_stokes_forcing(ex, z, q, **consts, body_force=bf, elastic=elastic, dx=dxq)
             F -= f
         self.bcs = self._boundary_conditions()
         options = dict(SNES_OPTIONS)
@@ -218,6 +211,4 @@ class MonolithicProblem:
         p.B["new"].x.array[:] = self._B_sym.x.array
         ns[p.map_v] = a[self.maps[3]]
         ns[p.map_p] = a[self.maps[4]]
-        if p.pressure_nullspace:
-            mean = p.comm.allreduce(fem.assemble_scalar(p._p_mean), op=MPI.SUM) / p._volume
-            ns[p.map_p] -= mean
+        p.navier_stokes.normalise_pressure()

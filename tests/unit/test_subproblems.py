@@ -566,7 +566,7 @@ def test_problem_builds_with_identity_B(physics):
     """Physics with G_F = G_S = 0 (B_solver is None, B ≡ I) and the default
     InitialData.B = None (B = I) build; B is the identity at every level. (At
     commit 824ecee both raised "Could not extract MPI communicator for Expression."
-    from FSIProblem._interpolate on the mesh-less ufl.Identity.)"""
+    from FieldState.interpolate on the mesh-less ufl.Identity.)"""
     msh = dmesh.create_unit_square(COMM, 4, 4)
     problem = FSIProblem(msh, physics, initial=InitialData(phi=lambda x: ufl.cos(x[0])))
     assert (problem.B_solver is None) == (not physics.elastic)

@@ -98,7 +98,7 @@ STABILISED = Stabilisation(supg_B=1.0, supg_phi=1.0, supg_ns=1.0, grad_div=0.5)
 def stabilised_results():
     out = {}
     for name, case in MMS_CASES.items():
-        case = replace(case, stabilisation=STABILISED, control=SubIterationControl(acceleration="aitken"))
+        case = replace(case, stabilisation=STABILISED, subiterations=SubIterationControl(acceleration="aitken"))
         out[name] = [run_level(case, lv, MPI.COMM_SELF) for lv in LEVELS]
     return out
 

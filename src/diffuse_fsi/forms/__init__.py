@@ -5,6 +5,9 @@ Each module exposes a pure function returning a UFL residual form that is
 the exact solution to build the manufactured forcing of Example 1
 (docs/validation/example1.md), so a term cannot drift between solver and
 verification.
+
+The residual functions hold the Galerkin terms of the paper's weak forms only; every
+stabilising term and its weight is in :mod:`diffuse_fsi.forms.stabilisation`.
 """
 
 from diffuse_fsi.forms.cahn_hilliard import cahn_hilliard_residual

@@ -14,12 +14,10 @@ half step (φ − φⁿ)/(Δt/2)), W'_lin(φ_κ, φ) = φ φ_κ² − φ, and th
 optional trace term (off by default, as in the paper's numerics;
 docs/theory/departures.md, "The ½ G′(φ) tr B term of (m4)").
 
-Streamline stabilisation of (m3) (optional; docs/theory/stabilisation.md): the strong residual
-R(φ, m) = φ_t + v_κ·∇φ − ∇·(M(φ_κ)∇m) − f_φ is also tested with τ_φ (v_κ·∇)κ.
-It vanishes on the exact solution (consistent), and a constant κ does not see it,
-so the discrete mass balance of (m3) is unchanged. At the falling-ball Péclet
-number (|v| h / (M γ/ε) ≈ 100) Galerkin advection of the tanh profile leaves
-over- and undershoots of φ ahead of and behind the body.
+The strong form of (m3), :func:`phase_strong_residual`, is what the streamline
+stabilisation tests (:func:`diffuse_fsi.forms.stabilisation.phase_supg`). At the
+falling-ball Péclet number (|v| h / (M γ/ε) ≈ 100) Galerkin advection of the tanh
+profile leaves over- and undershoots of φ ahead of and behind the body.
 
 Because (m3) is tested in the m-space and (m4) in the φ-space, a Dirichlet
 condition on φ (no-wetting, φ = 1) replaces rows of (m4) and leaves the mass
@@ -49,11 +47,8 @@ def cahn_hilliard_residual(
     eps: Any,
     B_lagged: Any | None = None,
     dx: ufl.Measure = ufl.dx,
-    supg_tau: Any | None = None,
-    source: Any | None = None,
-    dx_stab: ufl.Measure | None = None,
 ) -> ufl.Form:
-    """Residual of (m3)–(m4), linear in (φ, m).
+    """The Galerkin residual of (m3)–(m4), linear in (φ, m).
 
     Args:
         phi, m: the unknowns (trial functions) or, for manufactured forcing, the
@@ -66,9 +61,6 @@ def cahn_hilliard_residual(
         gamma, eps: γ (scaled surface tension) and ε (interface width).
         B_lagged: B_κ for the optional ½ G'(φ) tr B term; ``None`` omits it.
         dx: the cell measure (a quadrature degree may be attached).
-        supg_tau: τ_φ of the streamline term on (m3) (``None``: none).
-        source: the strong right-hand side f_φ of (m3) in the streamline term.
-        dx_stab: the measure of the streamline term (default ``dx``).
     """
     # (m3): D_t φ = ∇·(M ∇m), tested with κ; the flux term is integrated by
     # parts with M ∇m·n = 0 on ∂Ω (m8).
@@ -81,11 +73,6 @@ def cahn_hilliard_residual(
     F -= m * psi * dx
     if B_lagged is not None:
         F += 0.5 * materials.dG_dphi() * ufl.tr(B_lagged) * psi * dx
-    if supg_tau is not None:
-        R = phase_strong_residual(phi, m, phi_t=phi_t, v=v, phi_lagged=phi_lagged, materials=materials)
-        if source is not None:
-            R -= source
-        F += supg_tau * R * ufl.dot(v, ufl.grad(kappa)) * (dx if dx_stab is None else dx_stab)
     return F
 
 

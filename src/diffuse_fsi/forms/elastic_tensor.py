@@ -10,10 +10,8 @@ Find B (symmetric d×d, P1 per component) such that for all symmetric A::
 with φ = φ_{κ+1} (the fresh Cahn–Hilliard iterate), B_t given by the caller
 (in the half step (B − Bⁿ)/(Δt/2)), and (∇v)_ij = ∂v_i/∂x_j.
 
-Streamline stabilisation (optional; docs/theory/stabilisation.md): the strong residual
-R(B) = G [B_t + (v·∇)B − (∇v)B − B(∇v)ᵀ] + α (B − I) − δ_stab ΔB − f_B is also
-tested with τ_B (w·∇)A, w the lagged velocity. It vanishes on the exact solution
-(pass f_B as ``source`` for manufactured solutions), so the method stays consistent.
+The strong form of (m5), :func:`elastic_tensor_strong_residual`, is what the
+streamline stabilisation tests (:func:`diffuse_fsi.forms.stabilisation.elastic_supg`).
 
 Lumping (optional): G(φ) varies over orders of magnitude between neighbouring
 nodes of the interface tail (G_S = 5e5 against G_F = 0). With exact (consistent)
@@ -47,12 +45,8 @@ def elastic_tensor_residual(
     materials: MaterialLaws,
     delta_stab: Any,
     dx: ufl.Measure = ufl.dx,
-    supg_tau: Any | None = None,
-    supg_velocity: Any | None = None,
-    source: Any | None = None,
-    dx_stab: ufl.Measure | None = None,
 ) -> ufl.Form:
-    """Residual of (m5) with diffusive stabilisation, linear in B.
+    """The Galerkin residual of (m5) with the paper's diffusive term, linear in B.
 
     Args:
         B: the unknown (trial function) or the exact field.
@@ -63,10 +57,6 @@ def elastic_tensor_residual(
         materials: the material laws.
         delta_stab: the stabilisation coefficient δ_stab ≥ 0.
         dx: the cell measure.
-        supg_tau: τ_B of the streamline term (``None``: no stabilisation).
-        supg_velocity: the streamline direction w (default ``v``).
-        source: the strong right-hand side f_B in the streamline term.
-        dx_stab: the measure of the streamline term (default ``dx``).
     """
     I = ufl.Identity(len(v))  # noqa: E741
     G = materials.G(phi)
@@ -74,12 +64,6 @@ def elastic_tensor_residual(
     F += G * ufl.inner(upper_convected_transport(B, v), A) * dx
     F += materials.alpha(phi) * ufl.inner(B - I, A) * dx
     F += delta_stab * ufl.inner(ufl.grad(B), ufl.grad(A)) * dx
-    if supg_tau is not None:
-        w = v if supg_velocity is None else supg_velocity
-        R = elastic_tensor_strong_residual(B, B_t=B_t, v=v, phi=phi, materials=materials, delta_stab=delta_stab)
-        if source is not None:
-            R -= source
-        F += supg_tau * ufl.inner(R, ufl.dot(ufl.grad(A), w)) * (dx if dx_stab is None else dx_stab)
     return F
 
 

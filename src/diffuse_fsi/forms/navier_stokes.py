@@ -15,13 +15,9 @@ v_κ is lagged), (ρv)_t given by the caller (in the half step
 boundary terms vanish where z = 0. The continuity equation is tested with −q so
 that the saddle-point matrix is symmetric in its pressure blocks.
 
-Optional consistent stabilisation (docs/theory/stabilisation.md):
-
-- SUPG: the strong momentum residual R_M(v, p) (:func:`momentum_strong_residual`,
-  minus the strong forcing for manufactured solutions) tested with τ_M (w·∇)z;
-- grad–div: τ_div (∇·v, ∇·z).
-
-Both vanish on the exact solution.
+The strong momentum residual, :func:`momentum_strong_residual`, is what the
+streamline stabilisation tests (:func:`diffuse_fsi.forms.stabilisation.momentum_supg`;
+grad–div: :func:`diffuse_fsi.forms.stabilisation.grad_div`).
 """
 
 from __future__ import annotations
@@ -54,12 +50,8 @@ def navier_stokes_residual(
     eps: Any,
     body_force: Any,
     dx: ufl.Measure = ufl.dx,
-    supg_tau: Any | None = None,
-    grad_div: Any | None = None,
-    source: Any | None = None,
-    dx_stab: ufl.Measure | None = None,
 ) -> ufl.Form:
-    """Residual of (m1)–(m2), linear in (v, p).
+    """The Galerkin residual of (m1)–(m2), linear in (v, p).
 
     Args:
         v, p: the unknowns (trial functions) or the exact fields.
@@ -71,15 +63,7 @@ def navier_stokes_residual(
         gamma, eps: γ and ε of the capillary stress.
         body_force: f (acceleration; the force density is ρ(φ) f).
         dx: the cell measure.
-        supg_tau: τ_M of the streamline term, tested with τ_M (v_conv·∇)z
-            (``None``: off).
-        grad_div: the grad–div coefficient (``None``: off).
-        source: the strong momentum forcing f_v in the streamline term.
-        dx_stab: the measure of the stabilisation terms (default ``dx``); their
-            coefficients (τ, μ(φ), ...) are not polynomials, so a fixed quadrature
-            degree keeps their assembly cheap.
     """
-    dxs = dx if dx_stab is None else dx_stab
     rho = materials.rho(phi)
     F = ufl.inner(rho_v_t, z) * dx
     # (v_κ·∇)(ρ v): the gradient of ρv contracted with the convecting velocity
@@ -96,16 +80,6 @@ def navier_stokes_residual(
     F -= gamma * eps * ufl.inner(ufl.outer(ufl.grad(phi), ufl.grad(phi)), ufl.grad(z)) * dx
     # − ρ(φ) f: body force
     F -= ufl.inner(rho * body_force, z) * dx
-    if supg_tau is not None:
-        R = momentum_strong_residual(
-            v, p, rho_v_t=rho_v_t, v_conv=v_conv, phi=phi, m=m, B=B, materials=materials,
-            gamma=gamma, eps=eps, body_force=body_force,
-        )  # fmt: skip
-        if source is not None:
-            R -= source
-        F += supg_tau * ufl.inner(R, ufl.dot(ufl.grad(z), v_conv)) * dxs
-    if grad_div is not None:
-        F += grad_div * ufl.div(v) * ufl.div(z) * dxs
     return F
 
 
