@@ -32,7 +32,7 @@ setup() {
         .venv/bin/python -m pip install -q --upgrade pip
     fi
     # (re)install when the package or a test dependency is missing (mkdocs: the docs test)
-    if ! .venv/bin/python -c 'import diffuse_fsi, pytest, mkdocs, material, mkdocstrings_handlers.python' 2>/dev/null; then
+    if ! .venv/bin/python -c 'import diffuse_fsi, pytest, mkdocs, material, mkdocstrings_handlers.python, adios2' 2>/dev/null; then
         .venv/bin/python -m pip install -q -e '.[test]'
     fi
 }
