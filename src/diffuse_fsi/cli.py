@@ -15,7 +15,7 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
-from typing import Sequence
+from typing import Any, Sequence
 
 USAGE_ERROR = 2
 RUN_FAILED = 1
@@ -56,6 +56,20 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_parser("cases", help="list the built-in cases", description=(
         "List the built-in cases with a one-line description, the command that runs them, their file "
         "(copy it to start a case of your own) and their presets. Writes nothing."))  # fmt: skip
+    _add_convergence(sub)
+    _add_run(sub)
+    _add_study(sub)
+    tab = sub.add_parser("tabulate", help="the eps-study table and plot from existing run directories",
+                         description="Write OUT/study.csv, study.json and study.png from existing run directories.")
+    tab.add_argument("dirs", nargs="+", metavar="DIR")
+    tab.add_argument("--out", required=True, help="where study.csv, study.json, study.png go")
+    plot = sub.add_parser("plot", help="rebuild the figures of a run directory from its files", description=(
+        "Rebuild DIR/figures/*.png (time series, phi snapshots, streamlines) from DIR's files alone."))
+    plot.add_argument("dir")
+    return parser
+
+
+def _add_convergence(sub: Any) -> None:
     conv = sub.add_parser("convergence", help="manufactured-solution convergence study (paper Example 1)",
                           description=(
         "Run the manufactured-solution study of a case (the paper's Example 1: mms-case1, mms-case2) on "
@@ -69,6 +83,9 @@ def build_parser() -> argparse.ArgumentParser:
                       help="override a case key of level 0 (e.g. stabilisation.supg_B=1), repeatable")  # fmt: skip
     conv.add_argument("--quiet", action="store_true", help="no progress bar")
     conv.add_argument("--overwrite", action="store_true", help="replace the results OUT holds")
+
+
+def _add_run(sub: Any) -> None:
     run = sub.add_parser("run", help="run a case (a built-in name or a .toml file)", description=(
         "Run a case and write, into OUT (default results/NAME): case.toml (the resolved case), "
         "timeseries.csv (one row per step), fields/*.bp (VTX for ParaView), snapshots/, figures/*.png, "
@@ -84,6 +101,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--overwrite", action="store_true",
                      help="replace the run the output directory holds (its results are deleted)")  # fmt: skip
     run.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def _add_study(sub: Any) -> None:
     st = sub.add_parser("study", help="run a case over a list of eps and tabulate contact time, rebound, ...",
                         description=(
         "Run a case once per interface width eps into OUT/eps_<eps>/ (a run directory each) and write "
@@ -102,14 +122,6 @@ def build_parser() -> argparse.ArgumentParser:
                     help="continue the study OUT holds: reuse its finished runs, restart the interrupted ones")  # fmt: skip
     st.add_argument("--overwrite", action="store_true", help="replace the study OUT holds (its results are deleted)")
     st.add_argument("--quiet", action="store_true")
-    tab = sub.add_parser("tabulate", help="the eps-study table and plot from existing run directories",
-                         description="Write OUT/study.csv, study.json and study.png from existing run directories.")
-    tab.add_argument("dirs", nargs="+", metavar="DIR")
-    tab.add_argument("--out", required=True, help="where study.csv, study.json, study.png go")
-    plot = sub.add_parser("plot", help="rebuild the figures of a run directory from its files", description=(
-        "Rebuild DIR/figures/*.png (time series, phi snapshots, streamlines) from DIR's files alone."))
-    plot.add_argument("dir")
-    return parser
 
 
 def _cmd_cases() -> int:

@@ -22,6 +22,9 @@ Grammar (Python's precedence, lowest first)::
 expression is a number.
 
 This module imports UFL only inside :func:`to_ufl`.
+
+(~530 lines, most of them the allow-list, the messages and the two tree walkers of
+one small grammar; nothing else lives here.)
 """
 
 from __future__ import annotations

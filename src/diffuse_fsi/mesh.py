@@ -25,6 +25,9 @@ Conventions
 * Refinement is DOLFINx's Plaza algorithm on marked edges. Under MPI the
   refined mesh is repartitioned after each round (``redistribute=True``, the
   default) so that the cells stay balanced over the processes.
+
+(~600 lines: the mesh constructors, the two refinements, the wall tags and the
+resolution check share the conventions above; each function is short.)
 """
 
 from __future__ import annotations

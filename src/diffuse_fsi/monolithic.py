@@ -54,6 +54,9 @@ class MonolithicProblem:
     """Newton on the coupled half-step system, around an :class:`FSIProblem`."""
 
     def __init__(self, problem: FSIProblem, snes_options: dict[str, Any] | None = None) -> None:
+        """The mixed space, the coupled residual of (m1)–(m5) and its SNES, written out
+        in one place (~65 lines) so that the baseline can be read against the
+        partitioned sub-problems term by term."""
         self.p = problem
         msh = problem.mesh
         d = problem.dim

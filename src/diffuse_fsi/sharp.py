@@ -54,6 +54,9 @@ Columns (per body; ``nan`` for a body with no φ < 0):
 Needs a simplex mesh with affine (degree-1) geometry and Lagrange φ, v spaces
 whose cell dofs are in the reference order (DOLFINx Lagrange: always, the
 dofmap is permuted at build time); :meth:`SharpDiagnostics.supported` checks it.
+
+(~480 lines: the reference sub-simplices, the exact linear cuts in 2D and 3D and
+their vectorised sums belong together.)
 """
 
 from __future__ import annotations

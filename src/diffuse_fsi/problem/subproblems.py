@@ -8,6 +8,8 @@ plus the stabilisation terms of :mod:`diffuse_fsi.forms.stabilisation` that the
 case switches on (one ``if`` each), with the manufactured forcing of
 :mod:`diffuse_fsi.problem.manufactured` when an exact solution is given, and owns
 the :class:`~diffuse_fsi.linalg.LinearSolver` of the form.
+
+(~420 lines: four sub-problem classes and their Dirichlet data, each short.)
 """
 
 from __future__ import annotations
