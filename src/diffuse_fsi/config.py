@@ -11,6 +11,10 @@ plain directory name. The resolved case is written next to the results
 (:func:`dump_toml`) and can be loaded again unchanged.
 
 See ``docs/cases.md`` for the key-by-key reference.
+
+(~590 lines: the schema dataclasses, conversion by declared type, loading with
+presets and --set, the per-section validation and the TOML dump of one case
+description.)
 """
 
 from __future__ import annotations
@@ -25,7 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from diffuse_fsi import expressions
+from diffuse_fsi import expressions, solver_options
 from diffuse_fsi.parameters import (
     Discretisation,
     ParameterError,
@@ -33,6 +37,15 @@ from diffuse_fsi.parameters import (
     SolverOptions,
     Stabilisation,
     SubIterationControl,
+)
+from diffuse_fsi.solver_options import (  # noqa: F401  (re-exported: the allow-list lives there)
+    KSP_OPTIONS,
+    OWN_OPTIONS,
+    PC_FAMILIES,
+    PC_OPTIONS,
+    REFUSED_WORDS,
+    SolverOptionError,
+    petsc_option_allowed,
 )
 
 
@@ -333,10 +346,28 @@ def load_case(
 
 
 def validate(case: Case) -> Case:
-    """Cross-section checks (each message names the key)."""
-    d = case.domain.dim
-    dom = case.domain
+    """Cross-section checks (each message names the key), one section after the
+    other: case name, domain, time, bodies, initial data, boundary, mesh, numerics,
+    output, solvers, manufactured solution."""
     check_name(case.case.name)
+    _validate_domain(case)
+    _validate_time(case.time)
+    _validate_bodies(case)
+    _validate_initial(case)
+    _validate_boundary(case)
+    _validate_mesh(case)
+    _validate_numerics(case)
+    _validate_output(case.output)
+    for f in dataclasses.fields(SolverOptions):
+        check_solver_options(f.name, getattr(case.solvers, f.name))
+    _check_manufactured(case)
+    return case
+
+
+def _validate_domain(case: Case) -> None:
+    """``domain.*`` (dimension, extents, cells, diagonal) and the size of ``physics.body_force``."""
+    dom = case.domain
+    d = dom.dim
     if d not in (2, 3):
         raise ConfigError(f"domain.lower: 2 or 3 coordinates expected, got {d}")
     for name in ("upper", "cells"):
@@ -350,7 +381,10 @@ def validate(case: Case) -> Case:
         raise ConfigError(f"domain.diagonal must be right, left, crossed or union-jack, got {dom.diagonal!r}")
     if len(case.physics.body_force) != d:
         raise ConfigError(f"physics.body_force: {d} components expected, got {case.physics.body_force!r}")
-    t = case.time
+
+
+def _validate_time(t: Time) -> None:
+    """``time.*``: positive finite dt and end, cfl >= 0, cfl_where."""
     if not (t.dt > 0 and math.isfinite(t.dt)):
         raise ConfigError(f"time.dt must be > 0, got {t.dt!r}")
     if not (t.end > 0 and math.isfinite(t.end)):
@@ -359,6 +393,12 @@ def validate(case: Case) -> Case:
         raise ConfigError(f"time.cfl must be >= 0 (0: off), got {t.cfl!r}")
     if t.cfl_where not in ("interface", "everywhere"):
         raise ConfigError(f"time.cfl_where must be interface or everywhere, got {t.cfl_where!r}")
+
+
+def _validate_bodies(case: Case) -> None:
+    """``bodies[i]``: shape, centre, radius or semi-axes, and inside the domain."""
+    dom = case.domain
+    d = dom.dim
     for i, body in enumerate(case.bodies):
         key = f"bodies[{i}]"
         if body.shape not in ("circle", "sphere", "ellipse", "ellipsoid"):
@@ -376,10 +416,19 @@ def validate(case: Case) -> Case:
         for c, a, lo, up in zip(body.center, axes, dom.lower, dom.upper):
             if c - a <= lo or c + a >= up:
                 raise ConfigError(f"{key} lies (partly) outside the domain: center {body.center}, extent {axes}")
+
+
+def _validate_initial(case: Case) -> None:
+    """``initial.profile`` and the expression ``initial.phi``."""
     if case.initial.profile not in ("tanh", "sharp"):
         raise ConfigError(f"initial.profile must be tanh or sharp, got {case.initial.profile!r}")
     if case.initial.phi:
-        parse_expression(case.initial.phi, "initial.phi", d)
+        parse_expression(case.initial.phi, "initial.phi", case.domain.dim)
+
+
+def _validate_boundary(case: Case) -> None:
+    """``boundary.WALL``: known walls, velocity keywords or d values/expressions, φ condition."""
+    d = case.domain.dim
     for wall, bc in case.boundary.items():
         if wall not in WALLS[d]:
             raise ConfigError(f"boundary.{wall}: unknown wall; walls are {', '.join(WALLS[d])}")
@@ -399,6 +448,11 @@ def validate(case: Case) -> Case:
                     raise ConfigError(f"{key} must be finite, got {comp!r}")
         if bc.phi not in ("neumann", "dirichlet"):
             raise ConfigError(f"boundary.{wall}.phi must be neumann or dirichlet, got {bc.phi!r}")
+
+
+def _validate_mesh(case: Case) -> None:
+    """``mesh.*``: the refinement band, remeshing (needs a band and an interface), boxes."""
+    d = case.domain.dim
     m = case.mesh
     if m.band_h < 0 or m.band_width < 0:
         raise ConfigError("mesh.band_h and mesh.band_width must be >= 0")
@@ -411,17 +465,20 @@ def validate(case: Case) -> Case:
     for i, box in enumerate(m.boxes):
         if len(box.lower) != d or len(box.upper) != d or not box.h > 0:
             raise ConfigError(f"mesh.boxes[{i}]: lower/upper with {d} coordinates and h > 0 expected")
+
+
+def _validate_numerics(case: Case) -> None:
+    """``numerics.scheme``: partitioned or monolithic (the latter without stabilisation)."""
     if case.numerics.scheme not in ("partitioned", "monolithic"):
         raise ConfigError(f"numerics.scheme must be partitioned or monolithic, got {case.numerics.scheme!r}")
     if case.numerics.scheme == "monolithic" and case.stabilisation.active:
         raise ConfigError("numerics.scheme = monolithic has no stabilisation terms: set the stabilisation.* keys to 0")
-    o = case.output
+
+
+def _validate_output(o: Output) -> None:
+    """``output.*``: non-negative cadences."""
     if o.fields_every < 0 or o.checkpoint_every < 0:
         raise ConfigError("output.fields_every and output.checkpoint_every must be >= 0 (0: off)")
-    for f in dataclasses.fields(SolverOptions):
-        check_solver_options(f.name, getattr(case.solvers, f.name))
-    _check_manufactured(case)
-    return case
 
 
 def _check_manufactured(case: Case) -> None:
@@ -466,90 +523,10 @@ def parse_expression(text: str, key: str, dim: int) -> expressions.Expression:
         raise ConfigError(str(exc)) from None
 
 
-#: prefixes of sub-solvers, stripped (any number of times) before the option is checked
-_SUBSOLVER_PREFIX = re.compile(r"fieldsplit_[A-Za-z0-9]+_|sub_|mg_levels_(?:[0-9]+_)?|mg_coarse_")
-#: the KSP options accepted (Krylov method, tolerances, restarts, sides, norms)
-KSP_OPTIONS: frozenset[str] = frozenset({
-    "ksp_type", "ksp_rtol", "ksp_atol", "ksp_divtol", "ksp_max_it", "ksp_min_it",
-    "ksp_gmres_restart", "ksp_gmres_modifiedgramschmidt", "ksp_gmres_classicalgramschmidt",
-    "ksp_gmres_cgs_refinement_type", "ksp_gmres_preallocate", "ksp_norm_type", "ksp_pc_side",
-    "ksp_initial_guess_nonzero", "ksp_reuse_preconditioner", "ksp_error_if_not_converged",
-    "ksp_converged_use_initial_residual_norm", "ksp_richardson_scale", "ksp_chebyshev_eigenvalues",
-    "ksp_chebyshev_esteig", "ksp_chebyshev_esteig_steps", "ksp_lgmres_augment", "ksp_bcgsl_ell",
-    "ksp_diagonal_scale", "ksp_diagonal_scale_fix", "ksp_knoll",
-})  # fmt: skip
-#: the PC options accepted: the type, and the families of these preconditioners
-PC_OPTIONS: frozenset[str] = frozenset({"pc_type", "pc_use_amat"})
-PC_FAMILIES: tuple[str, ...] = (
-    "pc_factor_", "pc_fieldsplit_", "pc_gamg_", "pc_mg_", "pc_asm_", "pc_gasm_", "pc_bjacobi_", "pc_jacobi_",
-    "pc_sor_",
-)  # fmt: skip
-#: MUMPS controls ICNTL(N) / CNTL(N); ICNTL(1-3) are output units, ICNTL(22) out-of-core files
-_MUMPS = re.compile(r"mat_mumps_(icntl|cntl)_([0-9]+)")
-_MUMPS_ICNTL = frozenset(range(4, 61)) - {22}
-_MUMPS_CNTL = frozenset(range(1, 16))
-#: refused anywhere in a key, even under an allowed family: options that view, print,
-#: log or write files, read option files, or load code (python types)
-REFUSED_WORDS: tuple[str, ...] = (
-    "view", "monitor", "log", "options_file", "file", "draw", "history", "python", "_test", "dump",
-    "matlab", "binary", "info", "save",
-)  # fmt: skip
-#: the project's own keys per table (not PETSc options; consumed before PETSc sees the table)
-OWN_OPTIONS: dict[str, dict[str, type]] = {"cahn_hilliard": {"swap_rows": bool}}
-_OPTION_KEY = re.compile(r"[A-Za-z0-9_]+")
-_OPTION_VALUE = re.compile(r"[A-Za-z0-9_.+-]*")
-_ALLOWED_OPTIONS = (
-    "allowed: KSP settings (ksp_type, ksp_rtol, ksp_atol, ksp_max_it, ksp_gmres_restart, ...; "
-    "docs/cases.md, Solver options), pc_type and pc_factor_/fieldsplit_/gamg_/mg_/asm_/gasm_/bjacobi_/"
-    "jacobi_/sor_*, mat_mumps_icntl_N and mat_mumps_cntl_N, each also under the prefixes "
-    "fieldsplit_<split>_, sub_, mg_levels_, mg_coarse_"
-)
-
-
-def petsc_option_allowed(name: str) -> bool:
-    """Whether the PETSc option ``name`` (without the leading ``-``) is on the allow-list."""
-    if not _OPTION_KEY.fullmatch(name) or any(word in name for word in REFUSED_WORDS):
-        return False
-    rest = name
-    while m := _SUBSOLVER_PREFIX.match(rest):
-        rest = rest[m.end():]
-    if rest in KSP_OPTIONS or rest in PC_OPTIONS:
-        return True
-    if any(rest.startswith(family) and len(rest) > len(family) for family in PC_FAMILIES):
-        return True
-    mumps = _MUMPS.fullmatch(rest)
-    if mumps:
-        return int(mumps.group(2)) in (_MUMPS_ICNTL if mumps.group(1) == "icntl" else _MUMPS_CNTL)
-    return False
-
-
 def check_solver_options(table: str, options: dict[str, Any]) -> None:
-    """The PETSc options of ``solvers.<table>``: every key on the allow-list
-    (:func:`petsc_option_allowed`), every value a boolean, number or plain word."""
-    own = OWN_OPTIONS.get(table, {})
-    for name, value in options.items():
-        key = f"solvers.{table}.{name}"
-        if name in own:
-            if not isinstance(value, own[name]):
-                raise ConfigError(f"{key}: expected {own[name].__name__}, got {value!r}")
-            continue
-        if name.startswith("-"):
-            raise ConfigError(f"{key}: write PETSc option names without the leading '-'")
-        others = [t for t, keys in OWN_OPTIONS.items() if name in keys]
-        if others:
-            raise ConfigError(f"{key}: applies to solvers.{others[0]} only")
-        if not petsc_option_allowed(name):
-            raise ConfigError(
-                f"{key}: not an allowed PETSc option (options that view, monitor, log or write files, "
-                f"read option files or load code, and unknown options are refused; {_ALLOWED_OPTIONS})"
-            )
-        if not isinstance(value, (bool, int, float, str)):
-            raise ConfigError(f"{key}: expected a string, number or boolean, got {value!r}")
-        if isinstance(value, str) and (not _OPTION_VALUE.fullmatch(value) or "python" in value.lower()):
-            raise ConfigError(
-                f"{key}: {value!r} is not an allowed option value (letters, digits and _ . + - only; "
-                "no paths, viewers or python types)"
-            )
+    """The PETSc options of ``solvers.<table>`` pass the allow-list of
+    :mod:`diffuse_fsi.solver_options`; a refused one raises ConfigError naming the key."""
+    solver_options.check_solver_options(table, options, error=ConfigError)
 
 
 def velocity_value(wall: Wall) -> tuple[str, ...] | None:

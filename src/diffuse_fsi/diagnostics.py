@@ -137,6 +137,8 @@ Keys returned by :meth:`Diagnostics.__call__` (energies and geometry at level
 The ``sharp_*`` columns come from a :class:`~diffuse_fsi.sharp.SharpDiagnostics`
 (``sharp_subdivisions``, ``sharp_centers``); they are left out on meshes it does not
 handle (non-simplex cells or curved geometry) and with ``sharp_subdivisions=None``.
+
+(~460 lines, a third of them this account of the energy law and its columns.)
 """
 
 from __future__ import annotations
@@ -195,77 +197,89 @@ class Diagnostics:
     ) -> None:
         self.problem = problem
         self.comm = problem.comm
-        mesh = problem.mesh
         d = problem.dim
         self.dim = d
         self.vertical = d - 1
         md = {} if quadrature_degree is None else {"quadrature_degree": quadrature_degree}
-        dx = ufl.dx(domain=mesh, metadata=md)
-        mat = problem.materials
-        gamma, eps = problem.gamma, problem.eps
-        x = ufl.SpatialCoordinate(mesh)
-        I = ufl.Identity(d)  # noqa: E741
-
-        def fields(key: str) -> tuple[Any, Any, Any, Any]:
-            return (
-                problem.level("phi", key),
-                problem.level("m", key),
-                problem.level("v", key),
-                problem.level("B", key),
-            )
-
-        def energies(key: str) -> dict[str, Any]:
-            phi, _m, v, B = fields(key)
-            return {
-                "kinetic_energy": 0.5 * mat.rho(phi) * ufl.inner(v, v),
-                "elastic_energy": 0.5 * mat.G(phi) * ufl.tr(B),
-                "interface_energy": (gamma / eps) * double_well(phi)
-                + 0.5 * gamma * eps * ufl.inner(ufl.grad(phi), ufl.grad(phi)),
-            }
-
-        integrands: dict[str, Any] = {}
-        # --- level n (t^{n+1}): mass, geometry, motion, energies ----------------
-        phi, _m, v, _B = fields("n")
-        w = solid_fraction(clip(phi))
-        integrands["mass"] = phi
-        integrands["structure_volume"] = w
-        for i in range(d):
-            integrands[f"_first_moment_{_AXES[i]}"] = x[i] * w
-            integrands[f"_momentum_{_AXES[i]}"] = v[i] * w
-        integrands.update(energies("n"))
-        # --- level nm1 (t^n): energies for the balance -------------------------
-        integrands.update({f"{k}_prev": e for k, e in energies("nm1").items()})
-        # --- half step (t^{n+1/2}): dissipation and power -------------------------
-        phi, m, v, B = fields("new")
-        alpha = mat.alpha(phi)
-        integrands["viscous_dissipation"] = 2.0 * mat.mu(phi) * ufl.inner(symgrad(v), symgrad(v))
-        integrands["ch_dissipation"] = mat.M(phi) * ufl.inner(ufl.grad(m), ufl.grad(m))
-        integrands["relaxation_dissipation"] = 0.5 * alpha * ufl.tr(B)
-        integrands["relaxation_source"] = 0.5 * d * alpha
-        integrands["relaxation_net"] = 0.5 * alpha * ufl.tr(B - I)
-        integrands["body_force_power"] = mat.rho(phi) * ufl.inner(problem.body_force, v)
-        # terms that vanish for ∇·v = 0 but not for the weakly divergence-free
-        # Taylor–Hood velocity (see the module docstring, "Discrete balance")
-        integrands["capillary_mismatch_power"] = gamma * eps * ufl.inner(
-            ufl.outer(ufl.grad(phi), ufl.grad(phi)), ufl.grad(v)
-        ) - m * ufl.inner(v, ufl.grad(phi))
-        integrands["elastic_divergence_power"] = 0.5 * mat.G(phi) * ufl.tr(B) * ufl.div(v)
-        integrands["phi_div_v"] = phi * ufl.div(v)
+        dx = ufl.dx(domain=problem.mesh, metadata=md)
         self.trace_exchange = problem.physics.elastic and not problem.physics.trace_term
-        if self.trace_exchange:
-            integrands["trace_exchange_power"] = (
-                -0.5 * mat.dG_dphi() * mat.M(phi) * ufl.inner(ufl.grad(ufl.tr(B)), ufl.grad(m))
-            )
-
+        integrands: dict[str, Any] = {}
+        # level n (t^{n+1}): mass, geometry, motion, energies
+        integrands.update(self._motion_integrands())
+        integrands.update(self._energy_integrands("n"))
+        # level nm1 (t^n): energies for the balance
+        integrands.update({f"{k}_prev": e for k, e in self._energy_integrands("nm1").items()})
+        # half step (t^{n+1/2}): dissipation and power
+        integrands.update(self._half_step_integrands())
         self._names = list(integrands)
         self._forms = [fem.form(e * dx) for e in integrands.values()]
-        # --- sharp-interface measures of {φ < 0} (diffuse_fsi.sharp) ------------------
+        # sharp-interface measures of {φ < 0} (diffuse_fsi.sharp)
         self.sharp: SharpDiagnostics | None = None
         if sharp_subdivisions is not None and SharpDiagnostics.supported(problem):
             self.sharp = SharpDiagnostics(problem, subdivisions=sharp_subdivisions, centers=sharp_centers)
+        self._setup_nodal()
 
-        # --- nodal data of φ for extrema and gaps ---------------------------------
-        V_phi = problem.V_phi
+    # --- the integrands (built once) -----------------------------------------------
+    def _fields(self, key: str) -> tuple[Any, Any, Any, Any]:
+        """(φ, m, v, B) of the problem's level ``key``."""
+        p = self.problem
+        return p.level("phi", key), p.level("m", key), p.level("v", key), p.level("B", key)
+
+    def _motion_integrands(self) -> dict[str, Any]:
+        """Level n: ∫φ, the structure volume, its first moments and momentum (per axis)."""
+        phi, _m, v, _B = self._fields("n")
+        x = ufl.SpatialCoordinate(self.problem.mesh)
+        w = solid_fraction(clip(phi))
+        out: dict[str, Any] = {"mass": phi, "structure_volume": w}
+        for i in range(self.dim):
+            out[f"_first_moment_{_AXES[i]}"] = x[i] * w
+            out[f"_momentum_{_AXES[i]}"] = v[i] * w
+        return out
+
+    def _energy_integrands(self, key: str) -> dict[str, Any]:
+        """The kinetic, elastic and interface energy densities at level ``key``."""
+        phi, _m, v, B = self._fields(key)
+        mat, gamma, eps = self.problem.materials, self.problem.gamma, self.problem.eps
+        return {
+            "kinetic_energy": 0.5 * mat.rho(phi) * ufl.inner(v, v),
+            "elastic_energy": 0.5 * mat.G(phi) * ufl.tr(B),
+            "interface_energy": (gamma / eps) * double_well(phi)
+            + 0.5 * gamma * eps * ufl.inner(ufl.grad(phi), ufl.grad(phi)),
+        }
+
+    def _half_step_integrands(self) -> dict[str, Any]:
+        """The dissipation and power densities at the half step (level "new")."""
+        problem, d = self.problem, self.dim
+        mat, gamma, eps = problem.materials, problem.gamma, problem.eps
+        phi, m, v, B = self._fields("new")
+        alpha = mat.alpha(phi)
+        I = ufl.Identity(d)  # noqa: E741
+        out: dict[str, Any] = {
+            "viscous_dissipation": 2.0 * mat.mu(phi) * ufl.inner(symgrad(v), symgrad(v)),
+            "ch_dissipation": mat.M(phi) * ufl.inner(ufl.grad(m), ufl.grad(m)),
+            "relaxation_dissipation": 0.5 * alpha * ufl.tr(B),
+            "relaxation_source": 0.5 * d * alpha,
+            "relaxation_net": 0.5 * alpha * ufl.tr(B - I),
+            "body_force_power": mat.rho(phi) * ufl.inner(problem.body_force, v),
+        }
+        # terms that vanish for ∇·v = 0 but not for the weakly divergence-free
+        # Taylor–Hood velocity (see the module docstring, "Discrete balance")
+        out["capillary_mismatch_power"] = gamma * eps * ufl.inner(
+            ufl.outer(ufl.grad(phi), ufl.grad(phi)), ufl.grad(v)
+        ) - m * ufl.inner(v, ufl.grad(phi))
+        out["elastic_divergence_power"] = 0.5 * mat.G(phi) * ufl.tr(B) * ufl.div(v)
+        out["phi_div_v"] = phi * ufl.div(v)
+        if self.trace_exchange:
+            out["trace_exchange_power"] = (
+                -0.5 * mat.dG_dphi() * mat.M(phi) * ufl.inner(ufl.grad(ufl.tr(B)), ufl.grad(m))
+            )
+        return out
+
+    def _setup_nodal(self) -> None:
+        """Nodal data of φ for extrema and gaps: dof coordinates, the mesh's bounding
+        box, and the lattice-neighbour dof pairs of the sub-cell gap."""
+        problem, d = self.problem, self.dim
+        mesh, V_phi = problem.mesh, problem.V_phi
         # (the collapse map of DOLFINx 0.11 is a list of one array: map_phi has shape (1, N))
         self._map_phi = np.asarray(problem.map_phi).reshape(-1)
         self._coords = V_phi.tabulate_dof_coordinates()[:, :d].copy()
@@ -345,9 +359,24 @@ class Diagnostics:
         return g if math.isfinite(g) else math.nan
 
     def __call__(self, dt: float) -> dict[str, float]:
+        """The columns of the module docstring's table, in that order (collective)."""
+        val = self._assemble(dt)
+        out: dict[str, float] = {"mass": val["mass"], "structure_volume": val["structure_volume"]}
+        vol = val["structure_volume"]
+        for prefix, integral in (("centroid", "_first_moment"), ("velocity", "_momentum")):
+            for i in range(self.dim):
+                a = _AXES[i]
+                out[f"{prefix}_{a}"] = val[f"{integral}_{a}"] / vol if vol > 0 else math.nan
+        out.update(self._nodal_columns())
+        out.update(self._energy_columns(val, dt))
+        if self.sharp is not None:
+            out.update(self.sharp())
+        return out
+
+    def _assemble(self, dt: float) -> dict[str, float]:
+        """Every integral, summed over the ranks, with f at t^{n+1/2} (after
+        finish_step the problem's time is t^{n+1}; it is restored)."""
         problem = self.problem
-        d = self.dim
-        # f at t^{n+1/2}: after finish_step the problem's time is t^{n+1}
         t_full = float(problem.t.value)
         problem.t.value = t_full - 0.5 * dt
         try:
@@ -355,17 +384,11 @@ class Diagnostics:
         finally:
             problem.t.value = t_full
         total = self.comm.allreduce(local, op=MPI.SUM)
-        val = dict(zip(self._names, (float(a) for a in total)))
+        return dict(zip(self._names, (float(a) for a in total)))
 
-        out: dict[str, float] = {"mass": val["mass"], "structure_volume": val["structure_volume"]}
-        vol = val["structure_volume"]
-        for i in range(d):
-            a = _AXES[i]
-            out[f"centroid_{a}"] = val[f"_first_moment_{a}"] / vol if vol > 0 else math.nan
-        for i in range(d):
-            a = _AXES[i]
-            out[f"velocity_{a}"] = val[f"_momentum_{a}"] / vol if vol > 0 else math.nan
-
+    def _nodal_columns(self) -> dict[str, float]:
+        """The gaps and the nodal extrema of φ at level n."""
+        out: dict[str, float] = {}
         phi = self._phi_nodal()
         out["gap_bottom"], out["gap_bottom_interp"] = self.gap(phi)
         out["gap_wall"] = self.gap_to_box(phi)
@@ -373,21 +396,20 @@ class Diagnostics:
         pmax = float(phi.max()) if phi.size else -math.inf
         out["phi_min"] = self.comm.allreduce(pmin, op=MPI.MIN)
         out["phi_max"] = self.comm.allreduce(pmax, op=MPI.MAX)
+        return out
 
+    @staticmethod
+    def _energy_columns(val: dict[str, float], dt: float) -> dict[str, float]:
+        """Energies, rates and the balance residuals from the integrals ``val``."""
+        out: dict[str, float] = {}
         for key in ("kinetic_energy", "elastic_energy", "interface_energy"):
             out[key] = val[key]
         out["total_energy"] = out["kinetic_energy"] + out["elastic_energy"] + out["interface_energy"]
         out["total_energy_prev"] = (
             val["kinetic_energy_prev"] + val["elastic_energy_prev"] + val["interface_energy_prev"]
         )
-        for key in (
-            "viscous_dissipation",
-            "ch_dissipation",
-            "relaxation_dissipation",
-            "relaxation_source",
-            "relaxation_net",
-            "body_force_power",
-        ):
+        for key in ("viscous_dissipation", "ch_dissipation", "relaxation_dissipation",
+                    "relaxation_source", "relaxation_net", "body_force_power"):  # fmt: skip
             out[key] = val[key]
         out["trace_exchange_power"] = val.get("trace_exchange_power", 0.0)
         for key in ("capillary_mismatch_power", "elastic_divergence_power", "phi_div_v"):
@@ -408,8 +430,6 @@ class Diagnostics:
         out["energy_balance_residual_discrete"] = (
             out["energy_balance_residual"] - dt * out["divergence_power"]
         )
-        if self.sharp is not None:
-            out.update(self.sharp())
         return out
 
 

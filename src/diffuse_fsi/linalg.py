@@ -78,12 +78,7 @@ class LinearSolver:
         self.u = u
         self.bcs = list(bcs)
         self.timer = timer if timer is not None else PhaseTimer()
-        with self.timer(name, "compile"):
-            self.a = fem.form(a, jit_options=jit_options)
-            self.L = fem.form(L, jit_options=jit_options)
-            self.L_step = fem.form(L_step, jit_options=jit_options) if L_step is not None else None
-            # the residual b − A u of the current forms at the current u (defect correction)
-            self.R = fem.form(L - ufl.action(a, u), jit_options=jit_options) if frozen else None
+        self._compile(a, L, L_step, jit_options, frozen)
         self.frozen = frozen
         self._stale = True  # the operator must be assembled (and factorised) at the next solve
         self.counts = {"exact": 0, "corrections": 0}  # solves of each kind so far
@@ -92,45 +87,82 @@ class LinearSolver:
         self.x = self.b.duplicate()
         self.b_step = self.b.duplicate() if self.L_step is not None else None
         comm = u.function_space.mesh.comm
-
-        # A singular operator (v prescribed on all of ∂Ω: p up to a constant) is
-        # solved in L²₀ by a Krylov method that projects out the null space,
-        # preconditioned by an exact LU of the operator with one pressure row and
-        # column pinned. (MUMPS' null-pivot detection on the singular matrix
-        # returns a wrong solution: relative residual 1.5 in the manufactured
-        # Case 2 at h = 0.2.) The pressure mean is fixed by the caller afterwards
-        # (docs/theory/departures.md, "Mean-zero pressure").
-        self.nullspace = None
-        self.P = None
-        self._pin: list[int] = []
-        options = dict(DIRECT)
         # direct: MUMPS LU (the default); otherwise the Krylov method and
         # preconditioner of the options, e.g. fieldsplit/Schur with GAMG (the split
         # index sets come from ``fields``), with the null space projected out
         self.direct = {**DIRECT, **(petsc_options or {})}.get("pc_type") == "lu"
-        if nullspace_dofs is not None:
-            ns = self.b.duplicate()
-            ns.set(0.0)
-            n_owned = ns.getLocalSize()
-            owned = nullspace_dofs[nullspace_dofs < n_owned]
-            ns.array_w[owned] = 1.0
-            ns.normalize()
-            self.nullspace = PETSc.NullSpace().create(vectors=[ns], comm=comm)
-            self.A.setNullSpace(self.nullspace)
-            if self.direct:
-                first = comm.allgather(int(owned[0]) + self.A.getOwnershipRange()[0] if owned.size else -1)
-                pin_rank = next(r for r, g in enumerate(first) if g >= 0)
-                self._pin = [first[pin_rank]] if comm.rank == pin_rank else []
-                # the pressure block has no diagonal entries: the pinned one is added to
-                # the pattern of A as an explicit zero at the first assembly, and P is a
-                # same-pattern copy (inserting into an assembled-empty matrix instead
-                # costs a reallocation per row: 500 s at 1e5 unknowns)
-                self.A.setOption(PETSc.Mat.Option.NEW_NONZERO_ALLOCATION_ERR, False)
+        self._setup_nullspace(nullspace_dofs, comm)
+        options = self._options(petsc_options, nullspace_dofs is not None)
+        self._create_ksp(options, comm, fields, row_swap, nullspace_dofs is not None)
+        self.iterations = 0
+
+    def _compile(self, a: Any, L: Any, L_step: Any | None, jit_options: dict[str, Any] | None, frozen: bool) -> None:
+        """Compile the forms: a, L, L_step and (``frozen``) the residual R = L − a(u, ·)."""
+        with self.timer(self.name, "compile"):
+            self.a = fem.form(a, jit_options=jit_options)
+            self.L = fem.form(L, jit_options=jit_options)
+            self.L_step = fem.form(L_step, jit_options=jit_options) if L_step is not None else None
+            # the residual b − A u of the current forms at the current u (defect correction)
+            self.R = fem.form(L - ufl.action(a, self.u), jit_options=jit_options) if frozen else None
+
+    def _setup_nullspace(self, nullspace_dofs: np.ndarray | None, comm: Any) -> None:
+        """The constant null space on ``nullspace_dofs`` (if any), and for a direct
+        solve the pinned pressure row of the preconditioning matrix P.
+
+        A singular operator (v prescribed on all of ∂Ω: p up to a constant) is
+        solved in L²₀ by a Krylov method that projects out the null space,
+        preconditioned by an exact LU of the operator with one pressure row and
+        column pinned. (MUMPS' null-pivot detection on the singular matrix
+        returns a wrong solution: relative residual 1.5 in the manufactured
+        Case 2 at h = 0.2.) The pressure mean is fixed by the caller afterwards
+        (docs/theory/departures.md, "Mean-zero pressure").
+        """
+        self.nullspace = None
+        self.P = None
+        self._pin: list[int] = []
+        if nullspace_dofs is None:
+            return
+        ns = self.b.duplicate()
+        ns.set(0.0)
+        n_owned = ns.getLocalSize()
+        owned = nullspace_dofs[nullspace_dofs < n_owned]
+        ns.array_w[owned] = 1.0
+        ns.normalize()
+        self.nullspace = PETSc.NullSpace().create(vectors=[ns], comm=comm)
+        self.A.setNullSpace(self.nullspace)
+        if self.direct:
+            first = comm.allgather(int(owned[0]) + self.A.getOwnershipRange()[0] if owned.size else -1)
+            pin_rank = next(r for r, g in enumerate(first) if g >= 0)
+            self._pin = [first[pin_rank]] if comm.rank == pin_rank else []
+            # the pressure block has no diagonal entries: the pinned one is added to
+            # the pattern of A as an explicit zero at the first assembly, and P is a
+            # same-pattern copy (inserting into an assembled-empty matrix instead
+            # costs a reallocation per row: 500 s at 1e5 unknowns)
+            self.A.setOption(PETSc.Mat.Option.NEW_NONZERO_ALLOCATION_ERR, False)
+
+    def _options(self, petsc_options: dict[str, Any] | None, singular: bool) -> dict[str, Any]:
+        """The PETSc options: DIRECT, GMRES around it for a ``singular`` operator,
+        then the caller's; the MUMPS solver type only for LU or when asked for."""
+        options = dict(DIRECT)
+        if singular:
             options.update({"ksp_type": "gmres", "ksp_rtol": 1e-13, "ksp_atol": 1e-50, "ksp_max_it": 50})
         options.update(petsc_options or {})
         if not self.direct and "pc_factor_mat_solver_type" not in (petsc_options or {}):
             del options["pc_factor_mat_solver_type"]
-        self.prefix = f"dfsi_{name}_{id(self)}_"
+        return options
+
+    def _create_ksp(
+        self,
+        options: dict[str, Any],
+        comm: Any,
+        fields: Sequence[tuple[str, np.ndarray]],
+        row_swap: tuple[np.ndarray, np.ndarray] | None,
+        singular: bool,
+    ) -> None:
+        """The KSP under a prefix of its own, with the row swap Π (``row_swap``), the
+        fieldsplit index sets (``fields``) and ``options`` (removed from the options
+        database afterwards, except for fieldsplit)."""
+        self.prefix = f"dfsi_{self.name}_{id(self)}_"
         opts = PETSc.Options()
         for key, value in options.items():
             opts[self.prefix + key] = value
@@ -138,20 +170,13 @@ class LinearSolver:
         self.ksp.setOptionsPrefix(self.prefix)
         self.Pi = self.PiA = self.rhs = None
         if row_swap is not None:
-            if nullspace_dofs is not None:
-                raise ValueError(f"{name}: row_swap with a null space is not supported")
+            if singular:
+                raise ValueError(f"{self.name}: row_swap with a null space is not supported")
             self.Pi = _signed_swap(self.b, *row_swap)
             self.rhs = self.b.duplicate()
         self.ksp.setOperators(self.A, self.P if self.P is not None else self.A)
         if options.get("pc_type") == "fieldsplit" and fields:
-            start = self.A.getOwnershipRange()[0]
-            n_owned = self.b.getLocalSize()
-            pc = self.ksp.getPC()
-            pc.setType("fieldsplit")
-            pc.setFieldSplitIS(*[
-                (fname, PETSc.IS().createGeneral(np.sort(idx[idx < n_owned]).astype(PETSc.IntType) + start, comm=comm))
-                for fname, idx in fields
-            ])  # fmt: skip
+            self._set_fieldsplit(fields, comm)
         self.ksp.setFromOptions()
         self.A.setOptionsPrefix(self.prefix)
         self.A.setFromOptions()
@@ -162,7 +187,17 @@ class LinearSolver:
             # first set-up, after the first assembly)
             for key in options:
                 del opts[self.prefix + key]
-        self.iterations = 0
+
+    def _set_fieldsplit(self, fields: Sequence[tuple[str, np.ndarray]], comm: Any) -> None:
+        """A fieldsplit PC with one index set per (name, local dofs) of ``fields`` (owned dofs)."""
+        start = self.A.getOwnershipRange()[0]
+        n_owned = self.b.getLocalSize()
+        pc = self.ksp.getPC()
+        pc.setType("fieldsplit")
+        pc.setFieldSplitIS(*[
+            (fname, PETSc.IS().createGeneral(np.sort(idx[idx < n_owned]).astype(PETSc.IntType) + start, comm=comm))
+            for fname, idx in fields
+        ])  # fmt: skip
 
     def update_step_terms(self) -> None:
         """Assemble ``L_step`` (call once per time step, after its data change)."""
