@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Quick start on a fresh clone: set up .venv (if absent) and run the main job or the tests.
-#   ./quickstart.sh run          # the main job: falling-ball Case 1, quick preset, with figures -> results/
+#   ./quickstart.sh run          # the main job: falling-ball Case 1 bounces (quick preset) -> results/
 #   ./quickstart.sh convergence  # Example 1 convergence studies (both cases) -> results/
 #   ./quickstart.sh test         # the default test suite (includes the mpiexec -n 2 tests)
 set -euo pipefail
@@ -42,7 +42,8 @@ shift || true
 setup
 case "$cmd" in
     run)
-        exec .venv/bin/diffuse-fsi run falling-ball-case1 --preset quick --out results/falling-ball-case1-quick "$@"
+        # serial, one thread: at this size (about 5k cells) 2 ranks are slower than 1 (docs/performance.md)
+        OMP_NUM_THREADS=${OMP_NUM_THREADS:-1} exec .venv/bin/diffuse-fsi run falling-ball-case1 --preset quick --out results/falling-ball-case1-quick "$@"
         ;;
     convergence)
         for c in mms-case1 mms-case2; do

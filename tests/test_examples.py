@@ -24,9 +24,9 @@ def test_falling_ball_example_runs_and_the_ball_falls(tmp_path):
     assert [int(r["step"]) for r in rows] == list(range(1, 21))
     vy = [float(r["velocity_y"]) for r in rows]
     # from rest the ball accelerates downwards at every step (regression value: the
-    # quick preset with mu_F doubled, t = 0.004)
+    # quick preset with mu_F doubled, t = 0.006)
     assert all(b < a for a, b in zip(vy, vy[1:]))
-    assert vy[-1] == pytest.approx(-1.2767, rel=2e-3)
+    assert vy[-1] == pytest.approx(-3.9522, rel=2e-3)
 
 
 def _code_cells(cells: list[str]) -> list[str]:

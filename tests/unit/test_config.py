@@ -26,7 +26,7 @@ def test_precedence_defaults_file_set():
     assert case.physics.mu_F == 5e-4  # file over default (1.0)
     assert case.subiterations.max_iter == 50
     quick = load_case(BALL, preset="quick")
-    assert quick.physics.eps == 0.025 and quick.time.dt == 2e-4
+    assert quick.physics.eps == 0.015 and quick.time.dt == 3e-4 and quick.physics.fraction == "smoothstep"
     over = load_case(BALL, ["physics.eps=0.03", "time.end=0.01"], preset="quick")
     assert over.physics.eps == 0.03 and over.time.end == 0.01  # --set over preset over file
 
