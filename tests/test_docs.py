@@ -14,8 +14,9 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
-#: references to files that exist only outside the repository
-OUTSIDE = ("../shared", "SPEC.md", "SPEC §")
+#: references to files that exist only outside the repository (spelled in pieces, so that
+#: this file does not match itself)
+OUTSIDE = ("../" + "shared", "SPEC" + ".md", "SPEC" + " §")
 
 
 def test_docs_build_strict(tmp_path: Path) -> None:
