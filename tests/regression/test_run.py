@@ -217,3 +217,19 @@ def test_portable_keys_match_across_a_rounding_boundary():
     far = local.copy()
     far[0, 2] += 5
     assert not _match(saved, far)[1][0]
+
+
+def test_two_bodies_get_sharp_columns_each(tmp_path):
+    """Several bodies: the sharp φ < 0 columns per body (grouped around the bodies'
+    centres), each area near πR² of its tanh disc and each centroid at its body."""
+    import math
+
+    bodies = ('bodies=[{shape = "circle", center = [0.3, 0.6], radius = 0.15}, '
+              '{shape = "circle", center = [0.72, 0.55], radius = 0.1}]')  # fmt: skip
+    sets = COARSE + ["domain.cells=[24, 24]", "physics.eps=0.05", "time.end=0.0004", bodies]
+    run(load_case(builtin_case_files()["falling-ball-case1"], sets), tmp_path, quiet=True)
+    row = _rows(tmp_path / "timeseries.csv")[-1]
+    a0, a1 = float(row["sharp_area"]), float(row["sharp_area_1"])
+    assert a0 == pytest.approx(math.pi * 0.15**2, rel=0.03) and a1 == pytest.approx(math.pi * 0.1**2, rel=0.05)
+    assert float(row["sharp_centroid_x"]) == pytest.approx(0.3, abs=2e-3)
+    assert float(row["sharp_centroid_x_1"]) == pytest.approx(0.72, abs=2e-3)

@@ -265,7 +265,9 @@ def _build(case: Case, comm: MPI.Comm, chosen: CheckpointSet | None, timer: Phas
         else:
             problem = build_problem(case, comm, timer=timer)
         problem.mesh_points = points
-        diagnostics = Diagnostics(problem)
+        # several bodies: the sharp columns per body, grouped around the bodies' centres
+        seeds = [b.center for b in case.bodies] if len(case.bodies) > 1 else None
+        diagnostics = Diagnostics(problem, sharp_centers=seeds)
     return problem, diagnostics
 
 
@@ -428,7 +430,10 @@ def _remesh_now(state: RunState) -> None:
     from diffuse_fsi.diagnostics import Diagnostics
 
     with state.timer("remesh", "build"):
-        state.diagnostics = Diagnostics(state.problem)
+        # the bodies are grouped around their last centroids on the old mesh
+        sharp = getattr(state.diagnostics, "sharp", None)
+        seeds = None if sharp is None or sharp.centers is None else sharp.centers.tolist()
+        state.diagnostics = Diagnostics(state.problem, sharp_centers=seeds)
     with state.timer("output", "fields"):
         if state.writer is not None:
             state.writer.close()
