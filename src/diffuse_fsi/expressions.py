@@ -488,29 +488,27 @@ def _all(conditions: list[Any]) -> Any:
     """UFL ``And`` of conditions; constant (bool) members are folded."""
     import ufl
 
-    if any(c is False for c in conditions):
-        return False
-    rest = [c for c in conditions if c is not True]
-    if not rest:
-        return True
-    out = rest[0]
-    for c in rest[1:]:
-        out = ufl.And(out, c)
-    return out
+    return _fold(conditions, False, ufl.And)
 
 
 def _any(conditions: list[Any]) -> Any:
     """UFL ``Or`` of conditions; constant (bool) members are folded."""
     import ufl
 
-    if any(c is True for c in conditions):
-        return True
-    rest = [c for c in conditions if c is not False]
+    return _fold(conditions, True, ufl.Or)
+
+
+def _fold(conditions: list[Any], absorbing: bool, op: Any) -> Any:
+    """``op`` over the conditions: ``absorbing`` if one of them is that constant, the
+    other constant (the neutral one) if none is left after dropping it."""
+    if any(c is absorbing for c in conditions):
+        return absorbing
+    rest = [c for c in conditions if c is not (not absorbing)]
     if not rest:
-        return False
+        return not absorbing
     out = rest[0]
     for c in rest[1:]:
-        out = ufl.Or(out, c)
+        out = op(out, c)
     return out
 
 
