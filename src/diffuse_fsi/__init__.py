@@ -85,8 +85,10 @@ def builtin_cases() -> dict[str, Path]:
 def build_problem(case: Case, comm: MPI.Comm = MPI.COMM_WORLD) -> FSIProblem:
     """The mesh, boundary conditions and initial data of ``case`` as a ready problem:
     the object :func:`time_steps` advances (its fields ``problem.ns``, ``problem.ch``,
-    ``problem.B`` hold the time levels ``"n"`` and ``"nm1"``; ``problem.mass()``,
-    ``problem.mesh``). The mesh resolution check of ``diffuse-fsi run`` applies."""
+    ``problem.B`` hold the time levels ``"n"`` and ``"nm1"`` — ``problem.B`` the square
+    root b of B with ``physics.conformation = "sqrt"``, ``problem.conformation(level)``
+    B itself; ``problem.mass()``, ``problem.mesh``). The mesh resolution check of
+    ``diffuse-fsi run`` applies."""
     from diffuse_fsi.cases import build_problem as _build
 
     return _build(case, comm)

@@ -228,6 +228,26 @@ def adapted_mesh(case: Any, points: np.ndarray, comm: MPI.Comm) -> Any:
     return meshing.refine_band(base, distance, m.band_width, m.band_h, max_rounds=m.max_rounds)
 
 
+def band_displacement(case: Case, problem: Any) -> float:
+    """How far the interface has moved from where the mesh's band was built: the largest
+    distance of a current interface point (|φⁿ| < ½, :func:`diffuse_fsi.remesh.interface_points`)
+    to the points the mesh was built from (``problem.mesh_points``), or, on the initial
+    mesh, to the bodies' interface points (|signed distance| < 0.777 ε, where
+    |tanh(d/(√2 ε))| < ½); at most ``mesh.band_width`` (a lower bound beyond). Accurate
+    to about the spacing of the points (``band_h``/2); the same on every rank."""
+    points = remesh.interface_points(problem)
+    if len(points) == 0:
+        return 0.0
+    width = case.mesh.band_width
+    if problem.mesh_points is not None:
+        reference = remesh.decimate(problem.mesh_points, 0.5 * case.mesh.band_h)
+        moved = remesh.distance_to_points(reference, cutoff=width)(points.T)
+    else:
+        half = math.sqrt(2.0) * math.atanh(remesh.INTERFACE_LEVEL) * case.physics.eps
+        moved = np.clip(np.abs(signed_distance_numpy(case, points.T)) - half, 0.0, width)
+    return float(moved.max())
+
+
 def rebuild_on_interface(case: Case, problem: Any, comm: MPI.Comm, timer: Any) -> tuple[FSIProblem, dict[str, float]]:
     """A new problem on a mesh refined around the current interface, with every
     time level carried over (diffuse_fsi.remesh), and its ``remesh.csv`` entry; the

@@ -89,7 +89,10 @@ class MeshRefinement:
     size ``band_h`` (0: off), and boxes refined to their ``h``. With
     ``remesh_every = K > 0`` the band follows the interface: every K steps the
     mesh is rebuilt from the base mesh around the current φ = 0
-    (:mod:`diffuse_fsi.remesh`); otherwise the band is the initial interface's."""
+    (:mod:`diffuse_fsi.remesh`); otherwise the band is the initial interface's. With
+    ``remesh_distance = D > 0`` the rebuild at such a step happens only if the
+    interface has moved more than D from where the band was built
+    (:func:`diffuse_fsi.cases.band_displacement`)."""
 
     band_h: float = 0.0
     band_width: float = 0.0
@@ -97,6 +100,7 @@ class MeshRefinement:
     max_rounds: int = 8
     cells_per_eps: float = 1.0  # the interface region must have h <= eps / cells_per_eps
     remesh_every: int = 0
+    remesh_distance: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -169,7 +173,9 @@ class Numerics:
 
 
 #: the exact solutions a case can name (diffuse_fsi.solutions.SOLUTIONS, checked by a test)
-MANUFACTURED_SOLUTIONS: tuple[str, ...] = ("example1",)
+MANUFACTURED_SOLUTIONS: tuple[str, ...] = ("example1", "example1-spd")
+#: those whose B is positive definite (it has a square root: physics.conformation = "sqrt")
+POSITIVE_DEFINITE_SOLUTIONS: tuple[str, ...] = ("example1-spd",)
 
 
 @dataclass(frozen=True)
@@ -462,6 +468,12 @@ def _validate_mesh(case: Case) -> None:
         raise ConfigError(f"mesh.remesh_every must be >= 0 (0: off), got {m.remesh_every!r}")
     if m.remesh_every > 0 and not (m.band_h > 0 and (case.bodies or case.initial.phi)):
         raise ConfigError("mesh.remesh_every needs mesh.band_h > 0, mesh.band_width > 0 and an interface (bodies or initial.phi)")
+    if m.remesh_distance < 0 or (m.remesh_distance > 0 and m.remesh_distance >= m.band_width):
+        raise ConfigError(
+            f"mesh.remesh_distance must be >= 0 and below mesh.band_width (0: off), got {m.remesh_distance!r}"
+        )
+    if m.remesh_distance > 0 and m.remesh_every <= 0:
+        raise ConfigError("mesh.remesh_distance needs mesh.remesh_every > 0 (the steps at which it is checked)")
     for i, box in enumerate(m.boxes):
         if len(box.lower) != d or len(box.upper) != d or not box.h > 0:
             raise ConfigError(f"mesh.boxes[{i}]: lower/upper with {d} coordinates and h > 0 expected")
@@ -473,6 +485,8 @@ def _validate_numerics(case: Case) -> None:
         raise ConfigError(f"numerics.scheme must be partitioned or monolithic, got {case.numerics.scheme!r}")
     if case.numerics.scheme == "monolithic" and case.stabilisation.active:
         raise ConfigError("numerics.scheme = monolithic has no stabilisation terms: set the stabilisation.* keys to 0")
+    if case.numerics.scheme == "monolithic" and case.physics.conformation != "B":
+        raise ConfigError("numerics.scheme = monolithic supports physics.conformation = 'B' only")
 
 
 def _validate_output(o: Output) -> None:
@@ -491,6 +505,11 @@ def _check_manufactured(case: Case) -> None:
         )
     if case.domain.dim != 2:
         raise ConfigError(f"manufactured.solution = {name!r} is written for 2D domains")
+    if case.physics.conformation == "sqrt" and name not in POSITIVE_DEFINITE_SOLUTIONS:
+        raise ConfigError(
+            f"manufactured.solution = {name!r} has an indefinite B, without a square root "
+            f"(physics.conformation = 'sqrt'); use one of: {', '.join(POSITIVE_DEFINITE_SOLUTIONS)}"
+        )
     if case.bodies or case.initial.phi:
         raise ConfigError("manufactured.solution: the initial data are the exact fields; remove [[bodies]] and initial.phi")
     if case.boundary:

@@ -221,9 +221,10 @@ class Diagnostics:
 
     # --- the integrands (built once) -----------------------------------------------
     def _fields(self, key: str) -> tuple[Any, Any, Any, Any]:
-        """(φ, m, v, B) of the problem's level ``key``."""
+        """(φ, m, v, B) of the problem's level ``key`` (B = b·b with the square-root
+        conformation)."""
         p = self.problem
-        return p.level("phi", key), p.level("m", key), p.level("v", key), p.level("B", key)
+        return p.level("phi", key), p.level("m", key), p.level("v", key), p.conformation(key)
 
     def _motion_integrands(self) -> dict[str, Any]:
         """Level n: ∫φ, the structure volume, its first moments and momentum (per axis)."""
@@ -458,9 +459,17 @@ def max_speed(problem: Any) -> float:
 
 def max_trace_B(problem: Any) -> float:
     """max tr Bⁿ over the B nodes (tr I = d; growth in the fluid-side tail of the
-    interface, where G(φ) is small but not zero, is the high-Weissenberg signature)."""
-    B = problem.B["n"].x.array.reshape(-1, problem.B["n"].function_space.dofmap.index_map_bs)
-    d = problem.dim
-    diag = [i * (d + 1) - i * (i + 1) // 2 for i in range(d)]  # symmetric storage: row-major upper triangle
-    local = float(B[:, diag].sum(axis=1).max(initial=-np.inf)) if B.size else -np.inf
+    interface, where G(φ) is small but not zero, is the high-Weissenberg signature;
+    B = b·b node by node with the square-root conformation)."""
+    B = problem.state.nodal_conformation("n")
+    local = float(np.trace(B, axis1=1, axis2=2).max(initial=-np.inf)) if B.size else -np.inf
     return float(problem.comm.allreduce(local, op=MPI.MAX))
+
+
+def min_eigenvalue_B(problem: Any, key: str = "n") -> float:
+    """The smallest eigenvalue of B at level ``key`` over the B nodes: < 0 where B has
+    lost positive definiteness (≥ 0 by construction with the square-root conformation,
+    B = b·b)."""
+    B = problem.state.nodal_conformation(key)
+    local = float(np.linalg.eigvalsh(B).min(initial=np.inf)) if B.size else np.inf
+    return float(problem.comm.allreduce(local, op=MPI.MIN))

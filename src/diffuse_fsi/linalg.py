@@ -73,8 +73,11 @@ class LinearSolver:
         jit_options: dict[str, Any] | None = None,
         frozen: bool = False,
         row_swap: tuple[np.ndarray, np.ndarray] | None = None,
+        warm_start: bool = False,
     ) -> None:
         self.name = name
+        #: start the Krylov method from the current ``u`` (the caller sets it to a guess)
+        self.warm_start = warm_start
         self.u = u
         self.bcs = list(bcs)
         self.timer = timer if timer is not None else PhaseTimer()
@@ -178,6 +181,8 @@ class LinearSolver:
         if options.get("pc_type") == "fieldsplit" and fields:
             self._set_fieldsplit(fields, comm)
         self.ksp.setFromOptions()
+        if self.warm_start and not self.direct:
+            self.ksp.setInitialGuessNonzero(True)
         self.A.setOptionsPrefix(self.prefix)
         self.A.setFromOptions()
         self.b.setOptionsPrefix(self.prefix)
@@ -250,6 +255,8 @@ class LinearSolver:
         self._stale = False
         self.counts["exact"] += 1
         self.assemble()
+        if self.warm_start and not self.direct:
+            self.u.x.petsc_vec.copy(self.x)
         self._ksp_solve(self.b, "")
         with self.timer(self.name, "other"):
             self.x.ghostUpdate(addv=PETSc.InsertMode.INSERT, mode=PETSc.ScatterMode.FORWARD)

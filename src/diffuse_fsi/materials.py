@@ -24,6 +24,20 @@ makes μ > 2μ_F up to ≈ 9ε into the fluid (the viscous halo: on the tanh pro
 (docs/theory/departures.md, "Example 2: departures for the stiff ball").
 ρ stays linear in φ (the (M∇m·∇)v term of (m1) relies on it).
 
+``relaxation = "switch"`` (an option, not the paper) replaces the fluid fraction in
+α by the C¹ switch s(φ) = t²(3 − 2t), t = clamp(φ + ½, 0, 1): α = 0 wherever
+φ ≤ −½ and α = α_F wherever φ ≥ ½. The relaxation time λ(φ) = G(φ)/α(φ) is then
+infinite in the structure half of the profile (a purely elastic solid, as at
+φ = −1 in the paper) and at most G(½)/α_F in the fluid half, which a large α_F
+makes a small fraction of a step (with G_F = 0, α_F sets no physics of the pure
+fluid, where B = I whatever its value). The paper's linear α gives
+λ = (G_S/α_F)(1−φ)/(1+φ) instead, smooth through the interface: a Maxwell rim
+of the solid and an Oldroyd-B skin of the fluid at any finite ε. Same values at
+φ = ±1, so the sharp-interface limit is the paper's (docs/theory/model.md,
+"Material laws"). The switch spans φ ∈ [−½, ½], about 1.6ε of the tanh profile,
+so the mesh resolves it where h ≤ ε; G is not switched (a jump of G within a cell
+drives B off I in the fluid, docs/theory/departures.md, "Tried and removed").
+
 The functions here take and return UFL expressions; the parameters are UFL
 constants (``dolfinx.fem.Constant``) so that the compiled kernels do not depend
 on their values and are reused across cases and refinement levels.
@@ -62,6 +76,12 @@ def double_well(phi: Any) -> Any:
     return 0.25 * (phi**2 - 1.0) ** 2
 
 
+def relaxation_switch(phi: Any) -> Any:
+    """s(φ) = t²(3 − 2t) with t = clamp(φ + ½, 0, 1): 0 for φ ≤ −½, 1 for φ ≥ ½, C¹."""
+    t = ufl.max_value(ufl.min_value(phi + 0.5, 1.0), 0.0)
+    return t * t * (3.0 - 2.0 * t)
+
+
 def double_well_derivative_linearised(phi: Any, phi_lagged: Any) -> Any:
     """The paper's linearisation W'_lin(φ_κ, φ_{κ+1}) = φ_{κ+1} φ_κ² − φ_{κ+1}
     (§5, "In this section, we use the double-well potential ..."); it is linear in
@@ -76,7 +96,8 @@ class MaterialLaws:
     Attributes are UFL constants (or floats). ``clip_phi`` selects the clipping of
     φ to [−1, 1] in the coefficients (module docstring). ``mobility_kind`` is
     ``"constant"`` (M = M₀) or ``"degenerate"`` (M = M₀ (1 − φ²), evaluated at
-    clipped φ so that M ≥ 0).
+    clipped φ so that M ≥ 0). ``relaxation`` is ``"fraction"`` (α follows the fluid
+    fraction) or ``"switch"`` (module docstring).
     """
 
     rho_F: Any
@@ -90,6 +111,7 @@ class MaterialLaws:
     mobility_kind: str = "constant"
     clip_phi: bool = True
     fraction: str = "linear"
+    relaxation: str = "fraction"
 
     def _phi(self, phi: Any) -> Any:
         return clip(phi) if self.clip_phi else phi
@@ -123,7 +145,10 @@ class MaterialLaws:
         return 0.5 * (self.G_F - self.G_S)
 
     def alpha(self, phi: Any) -> Any:
-        """Relaxation coefficient α(φ) = α_F (1+φ)/2 [dyne/(cm² s)]."""
+        """Relaxation coefficient [dyne/(cm² s)]: α_F times the fluid fraction (the paper:
+        α_F (1+φ)/2), or α_F s(φ) with ``relaxation = "switch"``."""
+        if self.relaxation == "switch":
+            return self.alpha_F * relaxation_switch(phi)
         return self.alpha_F * self._fluid(phi)
 
     def M(self, phi: Any) -> Any:

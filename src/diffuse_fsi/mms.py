@@ -22,6 +22,7 @@ from mpi4py import MPI
 
 from diffuse_fsi.cases import build_problem
 from diffuse_fsi.config import Case
+from diffuse_fsi.forms.elastic_tensor import principal_sqrt_2d
 from diffuse_fsi.problem import FSIProblem
 from diffuse_fsi.scheme import StepInfo, time_steps
 from diffuse_fsi.timing import PhaseTimer
@@ -68,17 +69,25 @@ class LevelResult:
     norms: list[dict[str, float]]
     mass_drift: float
     timings: dict[str, dict[str, float]]
+    #: the L² error of p (absolute: the exact p of Example 1 is 0)
+    e_p: float = math.nan
+    #: the relative L² error of b, the square root of B (square-root conformation; else nan)
+    e_b: float = math.nan
 
     def summary(self) -> dict[str, Any]:
-        return {
+        out = {
             "level": self.level,
             "dt": self.dt,
             "h": self.h,
             "e_v": self.e_v,
             "e_B": self.e_B,
             "e_phi": self.e_phi,
+            "e_p": self.e_p,
             "subiterations_mean": self.subiterations_mean,
         }
+        if math.isfinite(self.e_b):
+            out["e_b"] = self.e_b
+        return out
 
 
 class AnalysisNorms:
@@ -127,21 +136,31 @@ class AnalysisNorms:
 
 
 def relative_errors(problem: FSIProblem, t: float, quadrature_degree: int = 8) -> dict[str, float]:
-    """Relative L² errors of v, B, φ at time t against the problem's exact solution."""
+    """L² errors of v, B, φ, p at time t against the problem's exact solution, relative
+    to the exact field's norm (absolute where that is 0: p of Example 1). With the
+    square-root conformation ``e_B`` is the error of B = b·b (comparable with the B
+    form's), and ``e_b`` that of b against the square root of the exact B."""
     assert problem.exact is not None
     mesh = problem.mesh
     x = ufl.SpatialCoordinate(mesh)
     tc = fem.Constant(mesh, np.float64(t))
     dx = ufl.dx(domain=mesh, metadata={"quadrature_degree": quadrature_degree})
     out = {}
-    for name, exact in (("v", problem.exact.v), ("B", problem.exact.B), ("phi", problem.exact.phi)):
-        uh = problem.level(name, "n")
-        ue = exact(x, tc)
+    pairs = [
+        ("v", problem.level("v", "n"), problem.exact.v(x, tc)),
+        ("B", problem.conformation("n"), problem.exact.B(x, tc)),
+        ("phi", problem.level("phi", "n"), problem.exact.phi(x, tc)),
+        ("p", problem.level("p", "n"), problem.exact.p(x, tc)),
+    ]
+    if problem.physics.conformation == "sqrt":
+        pairs.append(("b", problem.level("B", "n"), principal_sqrt_2d(problem.exact.B(x, tc))))
+    for name, uh, ue in pairs:
         err = fem.form(ufl.inner(uh - ue, uh - ue) * dx)
-        ref = fem.form(ufl.inner(ue, ue) * dx)
         e2 = problem.comm.allreduce(fem.assemble_scalar(err), op=MPI.SUM)
-        r2 = problem.comm.allreduce(fem.assemble_scalar(ref), op=MPI.SUM)
-        out[f"e_{name}"] = math.sqrt(e2 / r2)
+        r2 = 0.0
+        if not isinstance(ue, ufl.constantvalue.Zero):  # (an empty form does not compile)
+            r2 = problem.comm.allreduce(fem.assemble_scalar(fem.form(ufl.inner(ue, ue) * dx)), op=MPI.SUM)
+        out[f"e_{name}"] = math.sqrt(e2 / r2) if r2 > 0.0 else math.sqrt(e2)
     return out
 
 
@@ -174,7 +193,8 @@ def run_level(case: Case, level: int, comm: MPI.Comm = MPI.COMM_WORLD, *, progre
     return LevelResult(
         level=level, dt=dt, h=h, e_v=errors["e_v"], e_B=errors["e_B"], e_phi=errors["e_phi"],
         subiterations_mean=float(np.mean(iters)), steps=len(iters), statuses=statuses, norms=series,
-        mass_drift=problem.mass() - mass0, timings=timer.as_dict(),
+        mass_drift=problem.mass() - mass0, timings=timer.as_dict(), e_p=errors["e_p"],
+        e_b=errors.get("e_b", math.nan),
     )  # fmt: skip
 
 

@@ -34,6 +34,7 @@ import numpy as np
 import ufl
 
 from diffuse_fsi.forms import cahn_hilliard_residual, elastic_tensor_residual, navier_stokes_residual
+from diffuse_fsi.parameters import ParameterError
 from diffuse_fsi.problem import FSIProblem
 from diffuse_fsi.problem import manufactured as mf
 
@@ -57,6 +58,8 @@ class MonolithicProblem:
         """The mixed space, the coupled residual of (m1)–(m5) and its SNES, written out
         in one place (~65 lines) so that the baseline can be read against the
         partitioned sub-problems term by term."""
+        if problem.physics.conformation != "B":
+            raise ParameterError("numerics.scheme = monolithic supports physics.conformation = 'B' only")
         self.p = problem
         msh = problem.mesh
         d = problem.dim

@@ -38,6 +38,10 @@ def _check_pos(obj: Any, *names: str) -> None:
             raise ParameterError(f"{name} must be > 0, got {value!r}")
 
 
+#: the values of ``Physics.conformation``: B itself, or its square root b (B = b·b)
+CONFORMATIONS: tuple[str, ...] = ("B", "sqrt")
+
+
 @dataclass(frozen=True)
 class Physics:
     """Material and model parameters (docs/theory/model.md). Units as the case chooses (the
@@ -63,17 +67,27 @@ class Physics:
     body_force: tuple[float, ...] = (0.0, 0.0)
     trace_term: bool = False
     clip_phi: bool = True
+    #: the variable of (m5): "B" (the paper's B) or "sqrt" (its symmetric square root
+    #: b, B = b·b: positive semidefinite by construction; docs/theory/weak-forms.md)
+    conformation: str = "B"
     #: phase fraction in μ, G, α: "linear" (1+φ)/2 (the paper) or "smoothstep"
     #: (2 + 3φ − φ³)/4 (flat at φ = ±1); see MaterialLaws. ρ stays linear.
     fraction: str = "linear"
+    #: α(φ): "fraction" (α_F times the fluid fraction above: the paper with "linear") or
+    #: "switch" (α_F s(φ), s = 0 for φ ≤ −½ and 1 for φ ≥ ½; see MaterialLaws)
+    relaxation: str = "fraction"
 
     def __post_init__(self) -> None:
         _check_finite(self)
         if self.fraction not in ("linear", "smoothstep"):
             raise ParameterError(f"fraction must be 'linear' or 'smoothstep', got {self.fraction!r}")
+        if self.relaxation not in ("fraction", "switch"):
+            raise ParameterError(f"relaxation must be 'fraction' or 'switch', got {self.relaxation!r}")
         if self.trace_term and self.fraction != "linear":
             # MaterialLaws.dG_dphi is the constant G' of the linear law
             raise ParameterError("trace_term (½ G'(φ) tr B) is implemented for fraction = 'linear' only")
+        if self.conformation not in CONFORMATIONS:
+            raise ParameterError(f"conformation must be 'B' or 'sqrt', got {self.conformation!r}")
         _check_pos(self, "rho_F", "rho_S", "eps")
         _check_nonneg(self, "mu_F", "mu_S", "G_F", "G_S", "alpha_F", "gamma", "mobility", "delta_stab")
         if self.mobility_kind not in ("constant", "degenerate"):
@@ -214,11 +228,21 @@ class SubIterationControl:
     #: units times sqrt(volume).
     increment_floor: float = 1e-8
     #: "none" (plain fixed point), "aitken" (dynamic relaxation of the sweep,
-    #: Irons–Tuck form of Aitken's Δ² on the scaled residual of v, φ, m and B) or
-    #: "anderson" (type-II Anderson mixing of the same scaled vectors)
+    #: Irons–Tuck form of Aitken's Δ² on the scaled residual of v, φ, m and B),
+    #: "anderson" (type-II Anderson mixing of the same scaled vectors) or "iqn-ils"
+    #: (the same quasi-Newton update, solved by QR with a filter, that also reuses the
+    #: secant columns of the previous accepted steps)
     acceleration: str = "none"
-    #: Anderson: the number of previous sweeps whose differences are mixed
+    #: Anderson: the number of previous sweeps whose differences are mixed; IQN-ILS:
+    #: the most columns of the current step (and of each reused step)
     anderson_depth: int = 5
+    #: IQN-ILS: the number of previous accepted steps whose columns are reused (0: none,
+    #: the Anderson update; 2: as few sweeps as 4 on the quick Case 1, with half the columns)
+    reuse_steps: int = 2
+    #: IQN-ILS: the QR2 filter drops a column whose part orthogonal to the newer columns
+    #: is below filter_tol times its norm (0: only exactly dependent columns; 0.5 took
+    #: no fewer sweeps on the quick Case 1)
+    filter_tol: float = 1e-2
     #: relaxation factor of the first sweep with Aitken (1: the plain sweep)
     omega0: float = 1.0
     #: bounds of the Aitken factor
@@ -260,12 +284,16 @@ class SubIterationControl:
             raise ParameterError(f"operators must be 'current' or 'frozen', got {self.operators!r}")
         if not 0.0 <= self.refresh_ratio < 1.0:
             raise ParameterError(f"refresh_ratio must be in [0, 1), got {self.refresh_ratio!r}")
-        if self.acceleration not in ("none", "aitken", "anderson"):
+        if self.acceleration not in ("none", "aitken", "anderson", "iqn-ils"):
             raise ParameterError(
-                f"acceleration must be 'none', 'aitken' or 'anderson', got {self.acceleration!r}"
+                f"acceleration must be 'none', 'aitken', 'anderson' or 'iqn-ils', got {self.acceleration!r}"
             )
         if self.anderson_depth < 1:
             raise ParameterError(f"anderson_depth must be >= 1, got {self.anderson_depth!r}")
+        if self.reuse_steps < 0:
+            raise ParameterError(f"reuse_steps must be >= 0, got {self.reuse_steps!r}")
+        if not 0.0 <= self.filter_tol < 1.0:
+            raise ParameterError(f"filter_tol must be in [0, 1), got {self.filter_tol!r}")
         if not 0 < self.omega_min <= self.omega0 <= self.omega_max:
             raise ParameterError(
                 "0 < omega_min <= omega0 <= omega_max expected, got "

@@ -11,6 +11,12 @@ homogeneous Neumann conditions, and the initial data are the exact fields at t =
     v_ref = 0.2 sin(πt) [sin(πx) cos(πy), −cos(πx) sin(πy)]
     B_ref = 1e−5 sin(πt) (x+10)² (y+10)² [[1, 6], [6, 5]]
     φ_ref = sin(πt) cos(πx) cos(πy),    p_ref = 0 (mean zero)
+
+B_ref is indefinite ([[1, 6], [6, 5]] has det −31) and vanishes at t = 0, so it has no
+square root: the square-root conformation (``physics.conformation = "sqrt"``) is
+verified on ``example1-spd``, the same fields with B = I + B_ref, positive definite
+for t ∈ [0, 1] on the unit square (smallest eigenvalue ≥ 1 − 0.147 (√40 − 3) > 0.51).
+Its elastic stress G(φ)(B − I) is that of ``example1``.
 """
 
 from __future__ import annotations
@@ -37,6 +43,11 @@ def B_ref(x: Any, t: Any) -> Any:
     return s * ufl.as_matrix([[1.0, 6.0], [6.0, 5.0]])
 
 
+def B_spd(x: Any, t: Any) -> Any:
+    """I + B_ref: positive definite for t ∈ [0, 1] on the unit square."""
+    return ufl.Identity(2) + B_ref(x, t)
+
+
 def phi_ref(x: Any, t: Any) -> Any:
     """sin(πt) cos(πx) cos(πy)."""
     pi = math.pi
@@ -51,4 +62,5 @@ def p_ref(x: Any, t: Any) -> Any:
 #: name -> (exact solution, the space dimension it is written for)
 SOLUTIONS: dict[str, tuple[ExactSolution, int]] = {
     "example1": (ExactSolution(v=v_ref, p=p_ref, phi=phi_ref, B=B_ref), 2),
+    "example1-spd": (ExactSolution(v=v_ref, p=p_ref, phi=phi_ref, B=B_spd), 2),
 }

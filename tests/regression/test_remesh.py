@@ -266,3 +266,42 @@ def test_remesh_frees_the_old_problem():
     assert entry["cells"] > 0 and new is not old
     assert all(s.ksp.handle == 0 and s.A.handle == 0 and s.b.handle == 0 for s in solvers)
     assert all(s.ksp.handle != 0 for s in new.solvers())
+
+
+def test_band_displacement_measures_the_motion():
+    """On the initial mesh the interface points are the bodies' (displacement 0); on a
+    mesh built around points shifted by 0.04 they are 0.04 away (to the node spacing,
+    band_h/2); beyond the band width the displacement saturates."""
+    from diffuse_fsi.cases import band_displacement
+
+    case = _case()
+    comm = MPI.COMM_WORLD
+    problem = build_problem(case, comm)
+    assert band_displacement(case, problem) == 0.0
+    problem.mesh_points = remesh.interface_points(problem) + np.array([0.0, 0.04, 0.0])
+    moved = band_displacement(case, problem)
+    assert 0.04 - 0.5 * case.mesh.band_h < moved < 0.04 + 0.5 * case.mesh.band_h
+    problem.mesh_points = remesh.interface_points(problem) + np.array([0.0, 1.0, 0.0])
+    assert band_displacement(case, problem) == pytest.approx(case.mesh.band_width)
+
+
+def test_remesh_distance_skips_needless_rebuilds(tmp_path):
+    """remesh_every = 1 with remesh_distance: a ball at rest is never remeshed; a
+    falling one is, each time once it has moved more than the distance."""
+    common = ["mesh.remesh_every=1", "time.end=0.002", "output.fields_every=0", "output.checkpoint_every=0"]
+    rest = load_case(builtin_case_files()["falling-ball-case1"], REMESH + common + ["mesh.remesh_distance=0.01", "physics.body_force=[0.0, 0.0]"])
+    run(rest, tmp_path / "rest", quiet=True)
+    log = tmp_path / "rest" / "remesh.csv"
+    assert not log.exists() or len(_rows(log)) == 0
+    assert len(_rows(tmp_path / "rest" / "timeseries.csv")) == 10  # the 10 steps ran
+    fall = load_case(builtin_case_files()["falling-ball-case1"], REMESH + common + ["mesh.remesh_distance=0.03", "physics.body_force=[0.0, -1e5]"])
+    run(fall, tmp_path / "fall", quiet=True)
+    rows = _rows(tmp_path / "fall" / "remesh.csv")
+    y = [float(r["sharp_centroid_y"]) for r in _rows(tmp_path / "fall" / "timeseries.csv")]
+    steps = [int(r["step"]) for r in rows]
+    assert 1 <= len(steps) <= 3, steps  # measured: steps 6 and 9 of 10
+    # each rebuild once the body has moved the distance (to the node spacing, 0.015)
+    y0 = 0.7
+    for k in steps:
+        assert y0 - y[k - 1] > 0.03 - 0.015, (steps, y)
+        y0 = y[k - 1]

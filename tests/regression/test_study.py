@@ -35,6 +35,17 @@ def test_contact_metrics_of_a_bounce():
     assert m["final_centroid_y"] == 0.3
 
 
+def test_sharp_area_drift_and_sweeps():
+    """The largest |A/A₀ − 1| of the φ < 0 area and the mean sweeps of steps ≥ 1."""
+    rows = _rows([0, 1, 2, 3], [1.0, 0.9, 0.8, 0.7], [0.8, 0.7, 0.6, 0.5])
+    for r, a, k, n in zip(rows, [0.2, 0.199, 0.1996, 0.2002], [0, 1, 2, 3], [0, 4, 6, 8], strict=True):
+        r.update(sharp_area=a, step=k, subiterations=n)
+    m = contact_metrics(rows, h_contact=0.1)
+    assert m["max_sharp_area_drift_rel"] == pytest.approx(0.005)
+    assert m["sweeps_per_step"] == pytest.approx(6.0)
+    assert contact_metrics(_rows([0, 1], [1.0, 0.9], [0.8, 0.7]), 0.1)["max_sharp_area_drift_rel"] is None
+
+
 def test_contact_metrics_without_contact():
     m = contact_metrics(_rows([0, 1, 2], [1.0, 0.9, 0.7], [0.8, 0.7, 0.5]), h_contact=0.1)
     assert m["contact_time"] is None and m["gap_reopening_after_contact"] is None

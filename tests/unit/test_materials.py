@@ -69,3 +69,51 @@ def test_fraction_rejections():
         Physics(fraction="smoothstep", trace_term=True)
 
 
+
+
+def switch_laws(fraction: str, alpha_F: float) -> MaterialLaws:
+    return MaterialLaws(**{**BALL, "alpha_F": alpha_F}, fraction=fraction, relaxation="switch")
+
+
+@pytest.mark.parametrize("fraction", ["linear", "smoothstep"])
+def test_switch_relaxation_time_bounds(fraction):
+    """relaxation = "switch": λ = G/α is infinite (α = 0) wherever φ ≤ −½ and at most
+    G(½)/α_F wherever φ ≥ ½; with the falling ball's G_S = 5e5 and α_F = 1e10 that is
+    λ ≤ 1.25e-5 s, an eighth of Δt = 1e-4, while the solid half is exactly elastic
+    (λ ≥ 100 T for any run time T). The paper's linear α has λ(−½) = 3 G_S/α_F and
+    λ(½) = G_S/(3 α_F) instead."""
+    alpha_F = 1e10
+    m = switch_laws(fraction, alpha_F)
+    G_half = value(m.G(fem.Constant(MSH, 0.5)))
+    for phi in (-1.05, -1.0, -0.9, -0.7, -0.5):
+        assert value(m.alpha(fem.Constant(MSH, phi))) == 0.0
+        assert value(m.G(fem.Constant(MSH, phi))) > 0.7 * 5e5
+    for phi in (0.5, 0.6, 0.8, 1.0, 1.05):
+        a = value(m.alpha(fem.Constant(MSH, phi)))
+        assert a == pytest.approx(alpha_F, rel=1e-12)
+        lam = value(m.G(fem.Constant(MSH, phi))) / a
+        assert lam <= G_half / alpha_F * (1 + 1e-12)
+    assert G_half / alpha_F <= 1.25e-5 * (1 + 1e-12)
+    # monotone and C¹ across the switch: s(0) = ½, s'(±½) = 0 (one-sided differences)
+    assert value(m.alpha(fem.Constant(MSH, 0.0))) == pytest.approx(alpha_F / 2, rel=1e-12)
+    d = 1e-4
+    for edge in (-0.5, 0.5):
+        inside = edge - d if edge > 0 else edge + d
+        ds = abs(value(m.alpha(fem.Constant(MSH, inside))) - value(m.alpha(fem.Constant(MSH, edge)))) / alpha_F
+        assert ds < 1e-7  # s ≈ 3 d² near the edges: no kink
+    samples = [value(m.alpha(fem.Constant(MSH, -0.5 + k / 20))) for k in range(21)]
+    assert all(b > a for a, b in zip(samples, samples[1:], strict=False))
+
+
+def test_paper_relaxation_time_is_smooth():
+    """The paper's law for comparison: λ(φ) = (G_S/α_F)(1−φ)/(1+φ), finite in the
+    solid half and long in the fluid half."""
+    m = laws("linear")
+    for phi, expected in ((-0.5, 3.0 * 5e5 / 5e4), (0.5, 5e5 / (3.0 * 5e4))):
+        p = fem.Constant(MSH, phi)
+        assert value(m.G(p)) / value(m.alpha(p)) == pytest.approx(expected, rel=1e-12)
+
+
+def test_relaxation_rejection():
+    with pytest.raises(ParameterError, match="relaxation"):
+        Physics(relaxation="steep")

@@ -757,3 +757,365 @@ def test_a_failed_solve_is_a_diverged_attempt_not_the_end_of_the_run():
     assert [i.exact_retry for i in infos] == [True, True] and [i.cuts for i in infos] == [0, 0]
     assert all("frozen: diverged after 3 sweeps (solve_failed=inf)" in i.failures[0] for i in infos)
     assert fake.calls.count("predict") == 4  # a failed solve leaves no iterate to continue from
+
+
+# --- IQN-ILS: quasi-Newton with the columns of previous steps ---------------------
+class LoggingFake(CoupledFake):
+    """CoupledFake recording every iterate the acceleration sets (one list per step)."""
+
+    MILD = [[0.5, 0.2, 0.0], [0.0, -0.4, 0.2], [0.1, 0.0, 0.3]]  # a faster, well-conditioned sweep
+
+    def __init__(self, *args, **kw) -> None:
+        super().__init__(*args, **kw)
+        self.iterates: list[list[list[float]]] = []
+
+    def predict(self) -> None:
+        super().predict()
+        self.iterates.append([])
+
+    def set_iterate(self, z) -> None:
+        super().set_iterate(z)
+        self.iterates[-1].append([float(c) for c in z])
+
+
+def _steps(acceleration: str, steps: int = 5, A=None, **kw) -> tuple[LoggingFake, list]:
+    """Steps of Δt = 0.1 on the 3-unknown CoupledFake: the same sweep matrix A in
+    every step, a new fixed point x* = xⁿ + Δt (and so a new affine part) per step."""
+    control = SubIterationControl(tol=1e-8, max_iter=200, stall_tol=0.0, acceleration=acceleration, **kw)
+    fake = LoggingFake({"v": 0.0, "phi": 0.0, "B": 0.0}, offset=0.5)
+    if A is not None:
+        fake.A = A
+    infos = list(time_steps(fake, dt=0.1, t_end=0.1 * steps - 1e-12, control=control))
+    assert all(i.status == CONVERGED for i in infos)
+    return fake, [i.subiterations for i in infos]
+
+
+def test_iqn_ils_reuse_solves_later_steps_in_two_sweeps():
+    """Step 1 leaves 3 = n secant columns of the fixed sweep matrix (5 differences,
+    QR2-filtered); reused, they make the first (quasi-Newton) update of step 2 exact to
+    the tolerance, so step 2 converges at its second sweep, and so do the later steps,
+    whose own two columns carry the same information. Measured (sweeps per step, tol
+    1e-8): Anderson and IQN-ILS without reuse 6 6 6 6 6, with reuse 6 2 2 2 2 (at tol
+    1e-10: 6 3 2 2 2, the reused columns of step 1's last sweeps being accurate to
+    ~1e-11 only)."""
+    _, anderson = _steps("anderson")
+    _, no_reuse = _steps("iqn-ils", reuse_steps=0)
+    _, one = _steps("iqn-ils", reuse_steps=1)
+    fake, three = _steps("iqn-ils", reuse_steps=3, filter_tol=1e-4)
+    assert anderson == no_reuse == [6, 6, 6, 6, 6]
+    assert one == three == [6, 2, 2, 2, 2]
+    assert fake.x_n["phi"] == pytest.approx(1.5, abs=1e-7)  # x' = 1 from x = 1 over 5 steps of 0.1
+
+
+def _anderson_reference(x0, sweep, depth: int, count: int) -> list:
+    """Type-II Anderson by an unregularised least-squares solve (numpy's lstsq)."""
+    import numpy as np
+
+    x, F, Gs, out = np.array(x0, float), [], [], []
+    for _ in range(count):
+        g = sweep(x)
+        F.append(g - x)
+        Gs.append(g)
+        F, Gs = F[-(depth + 1) :], Gs[-(depth + 1) :]
+        if len(F) > 1:
+            dF = np.diff(np.array(F), axis=0).T
+            dG = np.diff(np.array(Gs), axis=0).T
+            gamma = np.linalg.lstsq(dF, F[-1], rcond=None)[0]
+            x = g - dG @ gamma
+        else:
+            x = g
+        out.append(x.copy())
+    return out
+
+
+def test_iqn_ils_without_reuse_is_anderson():
+    """reuse_steps = 0: the iterates are Anderson's. With depth 1 on a well-conditioned
+    sweep, every iterate of 3 steps (22 sweeps each) agrees to 1e-12 (measured 5e-14;
+    Anderson's Tikhonov term is 1e-12 of its one-column normal equation). Deeper, the
+    regularised normal equations part from the least-squares solution as the columns
+    become nearly dependent (measured on CoupledFake, depth 3: 1.1e-3 at the fourth
+    update, of a nearly singular square system); there the QR solve equals the
+    unregularised least-squares solution to 1e-12."""
+    import numpy as np
+
+    from diffuse_fsi.scheme import IQNILS
+
+    mild = {"steps": 3, "A": LoggingFake.MILD, "anderson_depth": 1}
+    a, a_counts = _steps("anderson", **mild)
+    q, q_counts = _steps("iqn-ils", **mild, reuse_steps=0, filter_tol=0.0)
+    assert a_counts == q_counts == [22, 22, 22]
+    pairs = [(u, w) for sa, sq in zip(a.iterates, q.iterates, strict=True) for za, zq in zip(sa, sq, strict=True)
+             for u, w in zip(za, zq)]  # fmt: skip
+    assert len(pairs) == 3 * 21 * 3 and max(abs(u - w) for u, w in pairs) <= 1e-12
+    # depth 3 against the unregularised least-squares solution, one step
+    A, target = np.array(LoggingFake.MILD), np.full(3, 1.1)
+
+    def sweep(x):
+        return target + A @ (x - target)
+
+    iqn = IQNILS(0, 3, 0.0)
+    iqn.begin(lambda u, w: float(u @ w))
+    x, mine = np.full(3, 1.5), []
+    for _ in range(4):
+        x = iqn.update(x, sweep(x))
+        mine.append(x)
+    reference = _anderson_reference(np.full(3, 1.5), sweep, 3, 4)
+    assert max(np.abs(u - w).max() for u, w in zip(mine, reference)) <= 1e-12
+    assert np.abs(mine[-1] - target).max() <= 1e-11
+
+
+def test_the_filter_drops_a_duplicated_column():
+    """Two identical secant pairs: QR2 drops the older copy (|R_jj| = 0 · ‖V_j‖ against
+    the newer one) and the update is that of the distinct pairs to 1e-15. Without the
+    filter the copy stays, R is singular to working precision (|R_jj| / ‖V_j‖ = 1.4e-16)
+    and the coefficients are ±3.4e15: the update is off by 0.68."""
+    import numpy as np
+
+    from diffuse_fsi.scheme import SecantQR
+
+    def inner(u, w):
+        return float(u @ w)
+
+    rng = np.random.default_rng(3)
+    a, b, wa, wb, r = (rng.normal(size=8) for _ in range(5))
+
+    def update(qr):
+        return sum(c * w for c, w in zip(qr.coefficients(r), qr.W))
+
+    distinct = SecantQR(inner, 1e-2)
+    distinct.insert_front(a, wa)
+    distinct.insert_front(b, wb)
+    filtered, unfiltered = SecantQR(inner, 1e-2), SecantQR(inner, 0.0)
+    for qr in (filtered, unfiltered):
+        for v, w in ((a, wa), (b, wb), (b.copy(), wb.copy())):
+            qr.insert_front(v, w)
+    assert len(filtered) == 2 and filtered.filtered == 1
+    assert np.all(np.isfinite(filtered.coefficients(r)))
+    assert np.abs(update(filtered) - update(distinct)).max() <= 1e-15
+    V = np.array(filtered.V).T
+    assert np.abs(np.array(filtered.Q) @ V - filtered.R).max() <= 1e-14  # still V = Q R
+    assert len(unfiltered) == 3
+    rel = min(abs(unfiltered.R[j, j]) / np.linalg.norm(unfiltered.R[:, j]) for j in range(3))
+    assert rel < 1e-14
+    assert np.abs(update(unfiltered) - update(distinct)).max() > 0.1
+
+
+def test_secant_qr_stays_a_factorisation_through_inserts_and_deletes():
+    """Front insertions (Givens rotations) and deletions keep V = Q R, QᵀQ = I and R
+    upper triangular to 1e-14; the QR2 filter keeps the newest column."""
+    import numpy as np
+
+    from diffuse_fsi.scheme import SecantQR
+
+    rng = np.random.default_rng(7)
+    qr = SecantQR(lambda u, w: float(u @ w), 1e-2)
+    for k in range(7):
+        v = rng.normal(size=30) * 10.0 ** (-k)  # norms over 7 decades: QR2 keeps them all
+        qr.insert_front(v, -v)
+    qr.delete(3)
+    qr.delete(0)
+    qr.truncate(4)
+    V, Q = np.array(qr.V).T, np.array(qr.Q).T
+    assert len(qr) == 4 and qr.filtered == 0
+    assert np.abs(Q @ qr.R - V).max() <= 1e-14 * np.abs(V).max()
+    assert np.abs(Q.T @ Q - np.eye(4)).max() <= 1e-14
+    assert np.array_equal(qr.R, np.triu(qr.R))
+    # a column nearly in the span of the others (V₀ + V₁, 1e-6 off): QR2 in the
+    # newest-first order keeps it and V₀, and drops V₁
+    noise = rng.normal(size=30)
+    newest = V[:, 0] + V[:, 1] + 1e-6 * np.linalg.norm(V[:, 1]) * noise / np.linalg.norm(noise)
+    qr.insert_front(newest, newest)
+    assert len(qr) == 4 and qr.filtered == 1 and qr.rebuilds == 1
+    assert np.array_equal(qr.V[0], newest) and np.array_equal(qr.V[1], V[:, 0])
+    assert np.array_equal(qr.V[2], V[:, 2])  # V[:, 1] dropped
+
+
+def test_iqn_ils_history_is_reset():
+    """forget(), a failed attempt, another kind of sweep and another vector size each
+    drop the reused columns; an accepted attempt keeps at most reuse_steps steps."""
+    import numpy as np
+
+    from diffuse_fsi.scheme import IQNILS
+
+    def inner(u, w):
+        return float(u @ w)
+
+    A = np.array(CoupledFake.A)
+
+    def attempt(iqn, x, c, sweeps=4):
+        iqn.begin(inner)
+        for _ in range(sweeps):
+            x = iqn.update(x, c + A @ (x - c))
+        return x
+
+    iqn = IQNILS(2, 5, 0.0)  # no filter: every difference is a column
+    iqn.use_for("frozen")
+    attempt(iqn, np.zeros(3), np.ones(3))
+    iqn.accept()
+    assert iqn.reused == 3 and iqn.columns == 3  # 3 sweeps → 3 differences (4 updates)
+    iqn.forget()
+    assert iqn.columns == 0
+    for c in (1.0, 2.0, 3.0):  # three accepted steps: only the last two are kept
+        attempt(iqn, np.zeros(3), np.full(3, c), sweeps=2)
+        iqn.accept()
+    assert iqn.columns == 2 and sorted(set(iqn.qr.owner)) == [1, 2]
+    attempt(iqn, np.zeros(3), np.full(3, 4.0))
+    iqn.reject()
+    assert iqn.columns == 0
+    attempt(iqn, np.zeros(3), np.ones(3))
+    iqn.accept()
+    iqn.use_for("frozen")
+    assert iqn.columns > 0
+    iqn.use_for("exact")
+    assert iqn.columns == 0
+    attempt(iqn, np.zeros(3), np.ones(3))
+    iqn.accept()
+    assert iqn.columns > 0
+    before = iqn.stats["first_sweep_updates"]
+    iqn.begin(inner)
+    assert np.array_equal(iqn.update(np.zeros(5), np.ones(5)), np.ones(5))  # a new mesh: the plain sweep
+    assert iqn.columns == 0 and iqn.stats["first_sweep_updates"] == before
+
+
+def test_forget_makes_a_restart_exact():
+    """A run that forgets its IQN-ILS history after step 2 (as the driver does after a
+    checkpoint) continues exactly as a new generator started from step 2's state (a
+    restart, which has no history); without forget() the two differ."""
+    from diffuse_fsi.scheme import IQNILS
+
+    control = SubIterationControl(tol=1e-8, max_iter=200, stall_tol=0.0, acceleration="iqn-ils",
+                                  reuse_steps=3)  # fmt: skip
+
+    def fake():
+        return LoggingFake({"v": 0.0, "phi": 0.0, "B": 0.0}, offset=0.5)
+
+    def run(forget: bool):
+        f, acc = fake(), IQNILS.for_control(control)
+        infos = []
+        for info in time_steps(f, dt=0.1, t_end=0.5 - 1e-12, control=control, accelerator=acc):
+            infos.append(info)
+            if info.step == 2 and forget:
+                acc.forget()
+                state = dict(f.x_n)
+        return f, infos, state if forget else None
+
+    whole, infos, state = run(forget=True)
+    kept, kept_infos, _ = run(forget=False)
+    restarted = fake()
+    restarted.x_n = dict(state)
+    rest = list(time_steps(restarted, dt=0.1, t_end=0.5 - 1e-12, t0=infos[1].t, step0=2, control=control))
+    assert [i.subiterations for i in infos[2:]] == [i.subiterations for i in rest] == [6, 2, 2]
+    assert whole.iterates[2:] == restarted.iterates and whole.x_n == restarted.x_n  # bit for bit
+    assert [i.subiterations for i in kept_infos[2:]] == [2, 2, 2]
+
+
+_MPI_IQN = """
+import json
+import numpy as np
+from mpi4py import MPI
+from diffuse_fsi.scheme import IQNILS, SecantQR
+
+comm = MPI.COMM_WORLD
+n, rows = 12, [range(0, 5), range(5, 12)]  # an uneven split
+rng = np.random.default_rng(11)
+M = rng.normal(size=(n, n))
+G = 0.6 * M / max(abs(np.linalg.eigvals(M)))
+cs = [rng.normal(size=n) for _ in range(3)]
+cols = [rng.normal(size=n) * 10.0 ** (-k) for k in range(6)]
+cols += [cols[2].copy(), cols[0] + cols[1] + 1e-6 * cols[1]]  # a copy, a nearly dependent column
+r = rng.normal(size=n)
+
+
+def factorise(mine, inner):
+    qr = SecantQR(inner, 1e-2)
+    for v in cols:
+        qr.insert_front(v[mine].copy(), 2.0 * v[mine])
+    qr.delete(2)
+    return qr
+
+
+def steps(mine, gather, inner):
+    acc, x, out, ends, counts = IQNILS(2, 8, 1e-2), np.zeros(n)[mine], [], [], []
+    for c in cs:
+        acc.begin(inner)
+        for k in range(1, 60):
+            g = (G @ gather(x) + c)[mine]
+            f = g - x
+            if np.sqrt(inner(f, f)) < 1e-8:
+                break
+            x = acc.update(x, g)
+            out.append(gather(x))
+        acc.accept(x, g)
+        counts.append(k)
+        ends.append(gather(x))
+    return out, ends, counts
+
+
+def run(mine, gather, inner):
+    qr = factorise(mine, inner)
+    Q = np.array([gather(q) for q in qr.Q])
+    out, ends, counts = steps(mine, gather, inner)
+    return qr, Q, qr.coefficients(r[mine]), out, ends, counts
+
+
+mine = list(rows[comm.rank])
+par = run(mine, lambda x: np.concatenate(comm.allgather(x)), lambda a, b: comm.allreduce(float(a @ b), op=MPI.SUM))
+if comm.rank == 0:
+    ser = run(list(range(n)), lambda x: x, lambda a, b: float(a @ b))
+    first = par[5][0] - 1  # the updates of step 1
+    print(json.dumps({
+        "R": float(np.abs(par[0].R - ser[0].R).max()), "Q": float(np.abs(par[1] - ser[1]).max()),
+        "alpha": float(np.abs(par[2] - ser[2]).max() / np.abs(ser[2]).max()),
+        "kept": [len(par[0]), len(ser[0])], "filtered": [par[0].filtered, ser[0].filtered],
+        "step1": max(float(np.abs(u - w).max()) for u, w in zip(par[3][:first], ser[3][:first])),
+        "ends": max(float(np.abs(u - w).max()) for u, w in zip(par[4], ser[4])),
+        "counts": [par[5], ser[5]],
+    }))
+"""
+
+
+@pytest.mark.mpi
+def test_iqn_ils_on_two_ranks_equals_serial(mpi_runner):
+    """The QR on global inner products of local parts (12 unknowns split 5/7 over 2
+    ranks) is the serial one: 8 columns over 6 decades, a copy and a nearly dependent
+    one among them (2 filtered, 1 deleted), give R, Q and the least-squares
+    coefficients to 1e-13 (measured 6e-16); 3 steps of IQN-ILS with reuse take the
+    serial sweep counts (17 6 3), the iterates of step 1 to 1e-12 (9e-16). Later steps
+    agree only to the accuracy of the reused columns: the last differences of a
+    converged step are ~1e-8 of the iterate, so their round-off (1e-16 / 1e-8) reaches
+    the next step's first update (measured: the steps' solutions agree to 1.3e-11)."""
+    out = mpi_runner(_MPI_IQN)
+    assert out["R"] <= 1e-13 and out["Q"] <= 1e-13 and out["alpha"] <= 1e-13
+    assert out["kept"] == [5, 5] and out["filtered"] == [2, 2]
+    assert out["counts"][0] == out["counts"][1]
+    assert out["step1"] <= 1e-12
+    assert out["ends"] <= 1e-9
+
+
+def test_iqn_ils_drops_reused_columns_that_do_not_help():
+    """A sweep with reused columns that reduces the residual by less than half drops
+    them (the step's own columns stay); one that halves it keeps them; a jump of more
+    than 4× clears everything (the restart, once per attempt)."""
+    import numpy as np
+
+    from diffuse_fsi.scheme import IQNILS
+
+    def inner(u, w):
+        return float(u @ w)
+
+    def primed():
+        iqn = IQNILS(2, 5, 1e-2)
+        iqn.begin(inner)
+        for x, g in (([0, 0, 0, 0], [0, 0, 1, 0]), ([0, 0, 1, 0], [0, 0, 1, 0.5]), ([0, 0, 1, 0.5], [0, 0, 1.2, 0.5])):
+            iqn.update(np.array(x, float), np.array(g, float))
+        iqn.accept()  # 2 reused columns, in the last two components
+        iqn.begin(inner)
+        iqn.update(np.zeros(4), np.array([1.0, 1.0, 0.0, 0.0]))  # residual norm √2
+        return iqn
+
+    for norm, reused, stale, restarts in ((0.4, 2, 0, 0), (0.8, 0, 1, 0), (6.0, 0, 0, 1)):
+        iqn = primed()
+        assert iqn.reused == 2
+        iqn.update(np.zeros(4), np.array([norm, -norm, 0.0, 0.0]))  # the ratio to the first sweep: norm
+        assert (iqn.reused, iqn.stats["stale"], iqn.stats["restarts"]) == (reused, stale, restarts)
+        assert iqn.columns == reused + (restarts == 0)  # the step's own column, but after a restart

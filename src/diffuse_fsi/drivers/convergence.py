@@ -13,7 +13,13 @@ from mpi4py import MPI
 from diffuse_fsi.config import Case, dump_toml, to_dict
 from diffuse_fsi.mms import LevelResult, observed_rates, run_level
 
-ERROR_KEYS = ("e_v", "e_B", "e_phi")
+ERROR_KEYS = ("e_v", "e_B", "e_phi", "e_p")
+#: with the square-root conformation (physics.conformation = "sqrt") also the error of b
+SQRT_ERROR_KEYS = (*ERROR_KEYS, "e_b")
+
+
+def _error_keys(case: Case) -> tuple[str, ...]:
+    return SQRT_ERROR_KEYS if case.physics.conformation == "sqrt" else ERROR_KEYS
 
 
 def study(
@@ -24,16 +30,18 @@ def study(
 ) -> tuple[list[LevelResult], dict[str, list[float]]]:
     """Run ``levels`` of ``case``; return per-level results and observed rates."""
     results = [run_level(case, level, comm, progress=progress) for level in levels]
-    rates = {key: observed_rates(results, key) for key in ERROR_KEYS}
+    rates = {key: observed_rates(results, key) for key in _error_keys(case)}
     return results, rates
 
 
 def format_table(case: Case, results: list[LevelResult], rates: dict[str, list[float]]) -> str:
-    head = f"{'level':>5} {'dt':>9} {'h':>9} {'e_v':>10} {'rate':>5} {'e_B':>10} {'rate':>5} {'e_phi':>10} {'rate':>5} {'subit':>6}"
+    keys = _error_keys(case)
+    columns = (f"{key:>10} {'rate':>5}" for key in keys)
+    head = " ".join([f"{'level':>5} {'dt':>9} {'h':>9}", *columns, f"{'subit':>6}"])
     lines = [f"case {case.case.name}: {case.case.description}", head]
     for i, r in enumerate(results):
         cols = [f"{r.level:>5d} {r.dt:>9.4g} {r.h:>9.4g}"]
-        for key in ERROR_KEYS:
+        for key in keys:
             rate = f"{rates[key][i - 1]:5.2f}" if i > 0 else f"{'-':>5}"
             cols.append(f"{getattr(r, key):>10.3e} {rate}")
         cols.append(f"{r.subiterations_mean:>6.2f}")

@@ -63,7 +63,7 @@ from diffuse_fsi.io.logs import (
     truncate_cuts_log,
 )
 from diffuse_fsi.io.rundir import RunDirectoryError, RunLock, Stopper, clear_run, refuse_existing
-from diffuse_fsi.scheme import ControllerState, SubIterationError, time_steps
+from diffuse_fsi.scheme import IQNILS, ControllerState, SubIterationError, time_steps
 from diffuse_fsi.timing import PhaseTimer
 
 
@@ -126,14 +126,20 @@ class RunState:
     t_row: float = 0.0  # wall_s of a row: the time since the previous row
     stopped: bool = False
     remesh_due: bool = False  # the last step is a remesh step
+    accelerator: IQNILS | None = None  # the IQN-ILS history of the current segment
 
     @property
     def root(self) -> bool:
         return self.comm.rank == 0
 
     def save_checkpoint(self) -> None:
+        """Checkpoint the last accepted step. A restart from it has no IQN-ILS history (it
+        is not checkpointed), so the run that goes on forgets it here too: a restarted
+        run then equals the uninterrupted one."""
         with self.timer("output", "checkpoint"):
             self.saved = (self.step, self.store.save(self.problem, self.step, self.t, asdict(self.controller)))
+        if self.accelerator is not None:
+            self.accelerator.forget()
         self.timings.write(self.step)
 
     def field_writer(self, step: int) -> FieldWriter | None:
@@ -314,11 +320,14 @@ def _advance(state: RunState) -> bool:
 
         driver = MonolithicProblem(state.problem)
     state.remesh_due = False
+    # IQN-ILS: a new history on each mesh (the vectors change), forgotten at each checkpoint
+    state.accelerator = IQNILS.for_control(case.subiterations)
     # should_stop is polled after each recorded step: a remesh step ends the segment
     # (without asking the stopper, which _stop_before_remesh asks instead)
     steps = time_steps(driver, dt=case.time.dt, t_end=state.t_end, t0=state.t, step0=state.step,
                        control=case.subiterations, should_stop=lambda: state.remesh_due or state.stopper(),
-                       controller=state.controller, dt_limit=_courant_cap(case, state.problem))  # fmt: skip
+                       controller=state.controller, dt_limit=_courant_cap(case, state.problem),
+                       accelerator=state.accelerator)  # fmt: skip
     for info in steps:
         _after_step(state, info)
     return state.remesh_due
@@ -345,8 +354,7 @@ def _after_step(state: RunState, info: Any) -> None:
     if state.series is not None:
         state.series.append(row)
     _write_fields(state, info.dt)
-    every = case.mesh.remesh_every
-    state.remesh_due = bool(every) and state.step % every == 0 and state.t < state.t_end - 1e-9 * case.time.dt
+    state.remesh_due = _remesh_due(state)
     if state.remesh_due:
         return
     if case.output.checkpoint_every and state.step % case.output.checkpoint_every == 0:
@@ -355,6 +363,21 @@ def _after_step(state: RunState, info: Any) -> None:
         gap = row.get("gap_bottom", float("nan"))
         state.bar.set_postfix(t=f"{state.t:.4g}", subit=info.subiterations, gap=f"{gap:.3g}")
         state.bar.update(1)
+
+
+def _remesh_due(state: RunState) -> bool:
+    """A remesh after this step: every ``mesh.remesh_every`` steps (not at the end), and
+    with ``mesh.remesh_distance`` only once the interface has moved that far from where
+    the band was built."""
+    m, t_end = state.case.mesh, state.t_end - 1e-9 * state.case.time.dt
+    if not m.remesh_every or state.step % m.remesh_every or state.t >= t_end:
+        return False
+    if m.remesh_distance <= 0:
+        return True
+    from diffuse_fsi.cases import band_displacement
+
+    with state.timer("remesh", "check"):
+        return band_displacement(state.case, state.problem) > m.remesh_distance
 
 
 def _check_finite(state: RunState) -> None:

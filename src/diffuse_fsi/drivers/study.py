@@ -39,7 +39,9 @@ def contact_metrics(rows: Sequence[dict[str, Any]], h_contact: float) -> dict[st
       stays between body and wall, so the gap can stay above one mesh size while the
       body has stopped: the reversal is the contact that the gap criterion misses;
     - ``final_centroid_y``, ``final_gap``, ``final_velocity_y``, ``t_end``;
-    - ``max_mass_drift_rel``.
+    - ``max_mass_drift_rel``; with the sharp columns, ``max_sharp_area_drift_rel``: the
+      largest |A/A₀ − 1| of the φ < 0 area A (the Cahn–Hilliard shrinkage of the body);
+    - ``sweeps_per_step``: the mean sub-iterations of the accepted attempts.
     """
     if not rows:
         raise ValueError("empty time series")
@@ -74,7 +76,21 @@ def contact_metrics(rows: Sequence[dict[str, Any]], h_contact: float) -> dict[st
         "final_velocity_y": float(rows[-1]["velocity_y"]),
         "t_end": t[-1],
         "max_mass_drift_rel": max(abs(float(r["mass_drift_rel"])) for r in rows),
+        "max_sharp_area_drift_rel": _sharp_area_drift(rows),
+        "sweeps_per_step": _mean_sweeps(rows),
     }
+
+
+def _sharp_area_drift(rows: Sequence[dict[str, Any]]) -> float | None:
+    if "sharp_area" not in rows[0] or not float(rows[0]["sharp_area"]) > 0:
+        return None
+    a0 = float(rows[0]["sharp_area"])
+    return max(abs(float(r["sharp_area"]) / a0 - 1.0) for r in rows)
+
+
+def _mean_sweeps(rows: Sequence[dict[str, Any]]) -> float | None:
+    steps = [float(r["subiterations"]) for r in rows if "subiterations" in r and int(float(r.get("step", 0))) > 0]
+    return sum(steps) / len(steps) if steps else None
 
 
 def eps_overrides(eps: float, scale: Sequence[tuple[str, float]], overrides: Sequence[str] = ()) -> list[str]:
@@ -225,7 +241,7 @@ def format_table(table: list[dict[str, Any]]) -> str:
 
     cols = ["eps", "contact_time", "reversal_time", "min_gap", "max_fall_speed", "lowest_centroid_y",
             "rebound_height", "final_centroid_y", "t_end",
-            "max_mass_drift_rel", "status"]  # fmt: skip
+            "max_mass_drift_rel", "max_sharp_area_drift_rel", "sweeps_per_step", "status"]  # fmt: skip
     lines = ["  ".join(f"{c:>18}" for c in cols)]
     for row in table:
         lines.append("  ".join(f"{f(row.get(c)):>18}" for c in cols))

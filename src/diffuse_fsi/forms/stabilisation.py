@@ -33,7 +33,7 @@ from typing import Any
 import ufl
 
 from diffuse_fsi.forms.cahn_hilliard import phase_strong_residual
-from diffuse_fsi.forms.elastic_tensor import elastic_tensor_strong_residual
+from diffuse_fsi.forms.elastic_tensor import elastic_tensor_strong_residual, sqrt_conformation_strong_residual
 from diffuse_fsi.forms.navier_stokes import momentum_strong_residual
 from diffuse_fsi.materials import MaterialLaws
 
@@ -135,6 +135,7 @@ def elastic_supg(
     delta_stab: Any,
     source: Any | None = None,
     streamline: Any | None = None,
+    b_lagged: Any | None = None,
     dx: ufl.Measure = ufl.dx,
 ) -> ufl.Form:
     """SUPG of (m5): τ_B (R, (w·∇)A) with the strong residual
@@ -143,6 +144,11 @@ def elastic_supg(
     streamline direction w (default the lagged velocity v). In the structure (α = 0)
     the transport of B is pure advection, where Galerkin P1 oscillates.
 
+    With ``b_lagged`` (the square-root conformation, B = b·b) the unknown ``B`` is b,
+    ``B_t`` its time derivative, and R is the strong residual of the b equation
+    (:func:`~diffuse_fsi.forms.elastic_tensor.sqrt_conformation_strong_residual`)
+    minus f_b.
+
     Args:
         B, A: the unknown and the (symmetric) test function.
         tau: τ_B (:func:`tau_elastic`).
@@ -150,10 +156,15 @@ def elastic_supg(
             :func:`~diffuse_fsi.forms.elastic_tensor.elastic_tensor_residual`.
         source: the strong forcing f_B (manufactured solutions; ``None``: none).
         streamline: w (default ``v``).
+        b_lagged: the previous iterate b_κ of the square-root form (``None``: the B form).
         dx: the measure of the term.
     """
     w = v if streamline is None else streamline
-    R = elastic_tensor_strong_residual(B, B_t=B_t, v=v, phi=phi, materials=materials, delta_stab=delta_stab)
+    terms = dict(v=v, phi=phi, materials=materials, delta_stab=delta_stab)
+    if b_lagged is None:
+        R = elastic_tensor_strong_residual(B, B_t=B_t, **terms)
+    else:
+        R = sqrt_conformation_strong_residual(B, b_t=B_t, b_lagged=b_lagged, **terms)
     if source is not None:
         R -= source
     return tau * ufl.inner(R, ufl.dot(ufl.grad(A), w)) * dx

@@ -11,6 +11,7 @@ and fields in table order::
     fields/phase.bp          phi  [-]              φ of the mixed CH level n
                              m    [energy/volume]  the chemical potential of the CH level n
     fields/cauchy_green.bp   B    [-]              Bⁿ interpolated into the full d×d tensor space
+                                                   (b·b with the square-root conformation)
 
 A new output field is one row of the table.
 """
@@ -67,16 +68,13 @@ def _component(level: str, dofs: str) -> Source:
     return source
 
 
-def _interpolated(level: str) -> Source:
-    """``problem.<level>["n"]`` interpolated into the field's space."""
+def _conformation(problem: Any, f: Any) -> Callable[[], None]:
+    """B at level n (``problem.conformation("n")``: b·b with the square-root
+    conformation) interpolated into the field's space."""
+    import dolfinx.fem as fem
 
-    def source(problem: Any, f: Any) -> Callable[[], None]:
-        import dolfinx.fem as fem
-
-        expr = fem.Expression(getattr(problem, level)["n"], f.function_space.element.interpolation_points)
-        return lambda: f.interpolate(expr)
-
-    return source
+    expr = fem.Expression(problem.conformation("n"), f.function_space.element.interpolation_points)
+    return lambda: f.interpolate(expr)
 
 
 OUTPUT_FIELDS: tuple[OutputField, ...] = (
@@ -84,7 +82,7 @@ OUTPUT_FIELDS: tuple[OutputField, ...] = (
     OutputField("p", "pressure", "force/area", _space("V_p"), _component("ns", "map_p")),
     OutputField("phi", "phase", "-", _space("V_phi"), _component("ch", "map_phi")),
     OutputField("m", "phase", "energy/volume", _space("V_m"), _component("ch", "map_m")),
-    OutputField("B", "cauchy_green", "-", _full_tensor, _interpolated("B")),
+    OutputField("B", "cauchy_green", "-", _full_tensor, _conformation),
 )
 
 

@@ -130,11 +130,19 @@ class FSIProblem:
         assert self.exact is not None
         s = self.state
         consts = dict(materials=s.materials, gamma=s.gamma, eps=s.eps)
-        return exact_fields(self.exact, s.x, s.t, **consts, trace_term=s.physics.trace_term)
+        return exact_fields(
+            self.exact, s.x, s.t, **consts, trace_term=s.physics.trace_term,
+            conformation=s.physics.conformation,
+        )  # fmt: skip
 
     def level(self, name: str, key: str = "n") -> Any:
         """A UFL view of field ``name`` ('v', 'p', 'phi', 'm', 'B') at level ``key``."""
         return self.state.level(name, key)
+
+    def conformation(self, key: str = "n") -> Any:
+        """B at level ``key`` as UFL (b·b with ``physics.conformation = "sqrt"``;
+        :meth:`FieldState.conformation`)."""
+        return self.state.conformation(key)
 
     def mass(self, key: str = "n") -> float:
         """∫ φ dx at level ``key`` ("n" or "nm1")."""
@@ -211,7 +219,8 @@ class FSIProblem:
             # p^{n+1/2} (the extrapolation 2p^{n+1/2} − p^n oscillates undamped)
             ns_np1 = self.ns["new"].x.array.copy()
             ns_np1[self.map_v] = self.v_np1.x.array
-            # (ex2) B^{n+1} = 2 B^{n+1/2} − B^n, or damped where the relaxation is stiff
+            # (ex2) B^{n+1} = 2 B^{n+1/2} − B^n (b alike for the square root), or damped
+            # where the relaxation is stiff
             if self.elastic_tensor is not None:
                 B_np1 = self.elastic_tensor.extrapolate()
             else:

@@ -17,7 +17,12 @@ import ufl
 
 from diffuse_fsi.forms import cahn_hilliard_residual, elastic_tensor_residual, navier_stokes_residual
 from diffuse_fsi.forms.cahn_hilliard import phase_strong_residual
-from diffuse_fsi.forms.elastic_tensor import elastic_tensor_strong_residual
+from diffuse_fsi.forms.elastic_tensor import (
+    elastic_tensor_strong_residual,
+    principal_sqrt_2d,
+    sqrt_conformation_residual,
+    sqrt_conformation_strong_residual,
+)
 from diffuse_fsi.forms.navier_stokes import momentum_strong_residual
 from diffuse_fsi.materials import MaterialLaws, double_well_derivative
 from diffuse_fsi.problem.state import SpaceTimeExpr
@@ -39,12 +44,14 @@ class ExactSolution:
 
 
 def exact_fields(
-    exact: ExactSolution, x: Any, t: Any, *, materials: MaterialLaws, gamma: Any, eps: Any, trace_term: bool
-) -> dict[str, Any]:
+    exact: ExactSolution, x: Any, t: Any, *, materials: MaterialLaws, gamma: Any, eps: Any, trace_term: bool,
+    conformation: str = "B",
+) -> dict[str, Any]:  # fmt: skip
     """The exact fields at the (variable) time ``t`` and their time derivatives:
     ``phi, v, B, p, m`` and ``phi_t, B_t, rho_v_t`` = ∂(ρ(φ) v)/∂t. Without
     ``exact.m``, m = γ (W'(φ)/ε − ε Δφ) [+ ½ G'(φ) tr B with ``trace_term``], (m4) in
-    strong form."""
+    strong form. With ``conformation = "sqrt"`` also ``b`` = the principal square root
+    of B (closed form, 2D only: B must be positive definite) and ``b_t``."""
     tv = ufl.variable(t)
     phi = exact.phi(x, tv)
     v = exact.v(x, tv)
@@ -56,7 +63,7 @@ def exact_fields(
         m = gamma * (double_well_derivative(phi) / eps - eps * ufl.div(ufl.grad(phi)))
         if trace_term:
             m = m + 0.5 * materials.dG_dphi() * ufl.tr(B)
-    return {
+    out = {
         "phi": phi,
         "v": v,
         "B": B,
@@ -66,6 +73,15 @@ def exact_fields(
         "B_t": ufl.diff(B, tv),
         "rho_v_t": ufl.diff(materials.rho(phi) * v, tv),
     }
+    if conformation == "sqrt":
+        if len(v) != 2:
+            raise ValueError(
+                "physics.conformation = 'sqrt' with a manufactured solution is implemented in 2D only "
+                "(the closed-form square root of B)"
+            )
+        b = principal_sqrt_2d(B)
+        out.update(b=b, b_t=ufl.diff(b, tv))
+    return out
 
 
 def _stress_tensor(ex: dict[str, Any], elastic: bool) -> Any:
@@ -89,9 +105,16 @@ def cahn_hilliard_forcing(
 
 
 def elastic_tensor_forcing(
-    ex: dict[str, Any], A: Any, *, materials: MaterialLaws, delta_stab: Any, dx: ufl.Measure
-) -> ufl.Form:
-    """⟨f_B, A⟩: the residual of (m5) on the exact fields."""
+    ex: dict[str, Any], A: Any, *, materials: MaterialLaws, delta_stab: Any, dx: ufl.Measure,
+    conformation: str = "B",
+) -> ufl.Form:  # fmt: skip
+    """⟨f_B, A⟩: the residual of (m5) on the exact fields (with ``conformation =
+    "sqrt"``: ⟨f_b, A⟩, the residual of the b equation on them, b_κ = b)."""
+    if conformation == "sqrt":
+        return sqrt_conformation_residual(
+            ex["b"], A, b_t=ex["b_t"], v=ex["v"], b_lagged=ex["b"], phi=ex["phi"], materials=materials,
+            delta_stab=delta_stab, dx=dx,
+        )  # fmt: skip
     return elastic_tensor_residual(
         ex["B"], A, B_t=ex["B_t"], v=ex["v"], phi=ex["phi"], materials=materials, delta_stab=delta_stab,
         dx=dx,
@@ -120,8 +143,15 @@ def phase_source(ex: dict[str, Any], materials: MaterialLaws) -> Any:
     )
 
 
-def elastic_source(ex: dict[str, Any], materials: MaterialLaws, delta_stab: Any) -> Any:
-    """f_B: the strong form of (m5) on the exact fields."""
+def elastic_source(
+    ex: dict[str, Any], materials: MaterialLaws, delta_stab: Any, conformation: str = "B"
+) -> Any:
+    """f_B: the strong form of (m5) on the exact fields (f_b with ``conformation = "sqrt"``)."""
+    if conformation == "sqrt":
+        return sqrt_conformation_strong_residual(
+            ex["b"], b_t=ex["b_t"], v=ex["v"], b_lagged=ex["b"], phi=ex["phi"], materials=materials,
+            delta_stab=delta_stab,
+        )  # fmt: skip
     return elastic_tensor_strong_residual(
         ex["B"], B_t=ex["B_t"], v=ex["v"], phi=ex["phi"], materials=materials, delta_stab=delta_stab
     )

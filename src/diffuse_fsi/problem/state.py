@@ -15,6 +15,12 @@ The keys of a group are the time *levels* ``"n"``, ``"nm1"`` (:data:`LEVELS`) an
 the *iterates* ``"new"`` (κ+1), ``"prev"`` (κ) of the step being solved
 (:data:`ITERATES`). :attr:`FieldState.fields` is the one table of the fields
 φ, m, B, v, p: its group, the field's collapsed space and its dofs in the group's space.
+
+The group ``B`` holds the variable of (m5): B itself, or with
+``physics.conformation = "sqrt"`` its symmetric square root b (B = b·b). Whatever
+uses B as a tensor (the elastic stress, the trace term, diagnostics, output) takes it
+from :meth:`FieldState.conformation` (UFL) or :meth:`FieldState.nodal_conformation`
+(nodal values); level ``"B"`` of :meth:`FieldState.level` is the stored variable.
 """
 
 from __future__ import annotations
@@ -30,6 +36,7 @@ import ufl
 from dolfinx import mesh as dmesh
 from mpi4py import MPI
 
+from diffuse_fsi.forms.elastic_tensor import conformation_tensor
 from diffuse_fsi.materials import MaterialLaws
 from diffuse_fsi.parameters import Discretisation, Physics
 
@@ -105,6 +112,7 @@ class FieldState:
             rho_F=const(p.rho_F), rho_S=const(p.rho_S), mu_F=const(p.mu_F), mu_S=const(p.mu_S),
             G_F=const(p.G_F), G_S=const(p.G_S), alpha_F=const(p.alpha_F), mobility=const(p.mobility),
             mobility_kind=p.mobility_kind, clip_phi=p.clip_phi, fraction=p.fraction,
+            relaxation=p.relaxation,
         )  # fmt: skip
         self.gamma = const(p.gamma)
         self.eps = const(p.eps)
@@ -166,6 +174,17 @@ class FieldState:
         entry = self.fields[name]
         f = self.groups[entry.group][key]
         return f if entry.index is None else ufl.split(f)[entry.index]
+
+    def conformation(self, key: str = "n") -> Any:
+        """B at level ``key`` as UFL: the stored field, or b·b with the square-root
+        conformation (``physics.conformation = "sqrt"``)."""
+        return conformation_tensor(self.B[key], self.physics.conformation)
+
+    def nodal_conformation(self, key: str = "n") -> np.ndarray:
+        """B at the nodes of its space (local, with ghosts) as full d×d matrices,
+        shape (nodes, d, d): the stored B, or b·b node by node (square root)."""
+        c = symmetric_to_full(self.B[key].x.array, self.dim)
+        return c @ c if self.physics.conformation == "sqrt" else c
 
     def values(self, name: str, key: str = "n") -> np.ndarray:
         """The dof values of field ``name`` at level ``key`` in its collapsed space (a copy)."""
@@ -256,6 +275,15 @@ class FieldState:
             self.ns[key].x.array[:] = 0.0
             self.ns[key].x.array[self.map_v] = v0.x.array
             self.interpolate(self.B[key], B0)
+            if self.physics.conformation == "sqrt" and initial.B is not None:
+                # b = the nodal principal square root of the interpolated B
+                self.B[key].x.array[:], lowest = nodal_sqrt(self.B[key].x.array, self.dim)
+                lowest = self.comm.allreduce(lowest, op=MPI.MIN)
+                if not lowest > 0.0:  # the relaxation (α/2)(b − b⁻¹) needs b invertible
+                    raise ValueError(
+                        "physics.conformation = 'sqrt' needs a positive definite initial B; "
+                        f"its smallest nodal eigenvalue is {lowest:.3g}"
+                    )
 
     def exact_initial(self, exact: ExactSolution, t0: float = 0.0) -> InitialData:
         """The initial data of the exact solution at ``t0``."""
@@ -263,6 +291,37 @@ class FieldState:
         return InitialData(
             phi=lambda x: exact.phi(x, tc), v=lambda x: exact.v(x, tc), B=lambda x: exact.B(x, tc)
         )
+
+
+def _symmetric_indices(d: int) -> list[tuple[int, int]]:
+    """(i, j) of the components of a symmetric d×d tensor in the storage order of the
+    symmetric Lagrange element (the row-major lower triangle: xx, yx, yy in 2D;
+    xx, yx, yy, zx, zy, zz in 3D)."""
+    return [(i, j) for i in range(d) for j in range(i + 1)]
+
+
+def symmetric_to_full(values: np.ndarray, d: int) -> np.ndarray:
+    """The dof array of a symmetric tensor field as full matrices, shape (nodes, d, d)."""
+    idx = _symmetric_indices(d)
+    sym = values.reshape(-1, len(idx))
+    out = np.empty((sym.shape[0], d, d))
+    for k, (i, j) in enumerate(idx):
+        out[:, i, j] = out[:, j, i] = sym[:, k]
+    return out
+
+
+def full_to_symmetric(matrices: np.ndarray) -> np.ndarray:
+    """The inverse of :func:`symmetric_to_full` (the symmetric part's upper triangle), flat."""
+    d = matrices.shape[-1]
+    return np.stack([matrices[:, i, j] for i, j in _symmetric_indices(d)], axis=1).ravel()
+
+
+def nodal_sqrt(values: np.ndarray, d: int) -> tuple[np.ndarray, float]:
+    """The principal square root of each nodal matrix of a symmetric tensor field (the
+    dof array; negative eigenvalues clipped to 0) and the smallest eigenvalue found."""
+    lam, Q = np.linalg.eigh(symmetric_to_full(values, d))
+    root = (Q * np.sqrt(np.clip(lam, 0.0, None))[:, None, :]) @ np.swapaxes(Q, 1, 2)
+    return full_to_symmetric(root), float(lam.min(initial=np.inf))
 
 
 def _collapsed(dofs_in_mixed: np.ndarray, dof_map: np.ndarray) -> np.ndarray:
@@ -299,7 +358,8 @@ class Iterates:
         }
 
     def increments(self, floor: float) -> dict[str, float]:
-        """Relative L² increments ‖z_{κ+1} − z_κ‖ / max(‖z_{κ+1}‖, floor) of v, φ, B:
+        """Relative L² increments ‖z_{κ+1} − z_κ‖ / max(‖z_{κ+1}‖, floor) of v, φ, B (of
+        the stored variable: b with the square-root conformation):
         the absolute floor keeps a field at rest (v ~ 1e-17 of round-off) from reading
         as an O(1) relative change."""
         local = np.array([fem.assemble_scalar(f) for pair in self._increment_forms.values() for f in pair])

@@ -24,7 +24,12 @@ import ufl
 from dolfinx import mesh as dmesh
 from mpi4py import MPI
 
-from diffuse_fsi.forms import cahn_hilliard_residual, elastic_tensor_residual, navier_stokes_residual
+from diffuse_fsi.forms import (
+    cahn_hilliard_residual,
+    elastic_tensor_residual,
+    navier_stokes_residual,
+    sqrt_conformation_residual,
+)
 from diffuse_fsi.forms import stabilisation as st
 from diffuse_fsi.linalg import LinearSolveError, LinearSolver, paired_rows
 from diffuse_fsi.parameters import SolverOptions, Stabilisation
@@ -152,6 +157,15 @@ class SubproblemSetup:
         """The measure of the Galerkin terms (``Discretisation.quadrature_degree``)."""
         return self.dx(self.state.disc.quadrature_degree)
 
+    @property
+    def dx_sqrt_conformation(self) -> ufl.Measure:
+        """The measure of the Galerkin terms of the square-root form of (m5): its spin
+        and relaxation are rational in b_κ (b_κ⁻¹, 1/tr b_κ), for which UFL's estimate
+        (10 for the default degrees) is no measure of accuracy; k_φ + 4 k_B (6 for P2 φ
+        and P1 b: b_κ⁻¹ counted as degree k_B) unless ``quadrature_degree`` is set."""
+        d = self.state.disc
+        return self.dx(d.quadrature_degree or d.degree_phi + 4 * d.degree_B)
+
     def dx_stabilisation(self, subproblem: str) -> ufl.Measure:
         """The measure of the stabilisation terms of ``subproblem``."""
         d = self.state.disc
@@ -190,7 +204,8 @@ class CahnHilliard:
         transport = dict(phi_t=phi_t, v=v_k, phi_lagged=s.level("phi", "prev"), materials=mat)
         F = cahn_hilliard_residual(
             phi, m, psi, kappa, **transport, gamma=s.gamma, eps=s.eps,
-            B_lagged=s.B["prev"] if (trace_term and s.physics.elastic) else None, dx=setup.dx_galerkin,
+            B_lagged=s.conformation("prev") if (trace_term and s.physics.elastic) else None,
+            dx=setup.dx_galerkin,
         )  # fmt: skip
         if stab.supg_phi > 0:
             F += st.phase_supg(
@@ -221,7 +236,9 @@ class CahnHilliard:
 
 
 class ElasticTensor:
-    """(m5) for B_{κ+1} with v_κ lagged and φ = φ_{κ+1}; and the extrapolation (ex2)."""
+    """(m5) for B_{κ+1} with v_κ lagged and φ = φ_{κ+1}, or (``physics.conformation =
+    "sqrt"``) for its square root b_{κ+1} with v_κ and b_κ lagged; and the
+    extrapolation (ex2)."""
 
     name = "elastic_tensor"
 
@@ -231,22 +248,30 @@ class ElasticTensor:
         self.state = s
         v_k, speed, h = setup.lagged()
         phi_new = s.level("phi", "new")
+        conformation = s.physics.conformation
         Bt = ufl.TrialFunction(s.V_B)
         A = ufl.TestFunction(s.V_B)
         B_t = (Bt - s.B["n"]) / hdt
-        transport = dict(B_t=B_t, v=v_k, phi=phi_new, materials=mat, delta_stab=s.delta_stab)
-        F = elastic_tensor_residual(Bt, A, **transport, dx=setup.dx_galerkin)
+        transport = dict(v=v_k, phi=phi_new, materials=mat, delta_stab=s.delta_stab)
+        # the square root b: the spin a(b_κ, ∇v_κ) and the linearised relaxation at b_κ
+        lagged = {"b_lagged": s.B["prev"]} if conformation == "sqrt" else {}
+        if lagged:
+            dx = setup.dx_sqrt_conformation
+            F = sqrt_conformation_residual(Bt, A, b_t=B_t, **transport, **lagged, dx=dx)
+        else:
+            F = elastic_tensor_residual(Bt, A, B_t=B_t, **transport, dx=setup.dx_galerkin)
         if stab.supg_B > 0:
             F += st.elastic_supg(
-                Bt, A, tau=st.tau_elastic(stab.supg_B, hdt, speed, h), **transport,
-                source=mf.elastic_source(ex, mat, s.delta_stab) if ex is not None else None,
+                Bt, A, tau=st.tau_elastic(stab.supg_B, hdt, speed, h), B_t=B_t, **transport, **lagged,
+                source=mf.elastic_source(ex, mat, s.delta_stab, conformation) if ex is not None else None,
                 dx=setup.dx_stabilisation(self.name),
             )  # fmt: skip
         L_step = None
         if ex is not None:
             L_step = mf.elastic_tensor_forcing(
-                ex, A, materials=mat, delta_stab=s.delta_stab, dx=setup.dx(setup.forcing_degree)
-            )
+                ex, A, materials=mat, delta_stab=s.delta_stab, dx=setup.dx(setup.forcing_degree),
+                conformation=conformation,
+            )  # fmt: skip
         self.solver = LinearSolver(
             self.name, ufl.lhs(F), ufl.rhs(F), s.B["new"], [],
             L_step=L_step, petsc_options=setup.options(self.name), timer=setup.timer, frozen=setup.frozen,
@@ -267,7 +292,8 @@ class ElasticTensor:
     def extrapolate(self) -> np.ndarray:
         """B^{n+1} = B^{n+1/2} + w (B^{n+1/2} − Bⁿ): w ≡ 1 (eq. ex2, Crank–Nicolson) or,
         with ``B_extrapolation = "damped"``, the nodal weight of
-        :func:`~diffuse_fsi.forms.stabilisation.damped_extrapolation_weight`."""
+        :func:`~diffuse_fsi.forms.stabilisation.damped_extrapolation_weight`; the
+        square root b is extrapolated alike."""
         half, old = self.state.B["new"].x.array, self.state.B["n"].x.array
         if self.damping is None:
             return 2.0 * half - old
@@ -296,7 +322,8 @@ class NavierStokes:
         rho_v_t = (mat.rho(phi_new) * v - mat.rho(s.level("phi", "n")) * s.level("v", "n")) / hdt
         momentum = dict(
             rho_v_t=rho_v_t, v_conv=v_k, phi=phi_new, m=s.level("m", "new"),
-            B=s.B["new"] if elastic else ufl.Identity(s.dim), materials=mat, gamma=s.gamma, eps=s.eps,
+            B=s.conformation("new") if elastic else ufl.Identity(s.dim), materials=mat, gamma=s.gamma,
+            eps=s.eps,
             body_force=s.body_force,
         )  # fmt: skip
         F = navier_stokes_residual(v, pr, z, q, **momentum, dx=setup.dx_galerkin)
@@ -362,11 +389,17 @@ class Projection:
         momentum = 2.0 * mat.rho(phi_half) * s.level("v", "new") - mat.rho(phi_n) * s.level("v", "n")
         L = ufl.inner(momentum, w) * dx
         self.solver = LinearSolver(
-            self.name, a, L, self.v_np1, bcs, petsc_options=setup.options(self.name), timer=setup.timer
-        )
+            self.name, a, L, self.v_np1, bcs, petsc_options=setup.options(self.name), timer=setup.timer,
+            warm_start=True,
+        )  # fmt: skip
+        self._ns_half, self._ns_n, self._map_v = s.ns["new"], s.ns["n"], s.map_v
 
     def solve(self) -> None:
-        """v^{n+1} (into :attr:`v_np1`) for φ^{n+1} set in :attr:`phi_np1`."""
+        """v^{n+1} (into :attr:`v_np1`) for φ^{n+1} set in :attr:`phi_np1`. An iterative
+        solve starts from 2 v^{n+1/2} − vⁿ, the extrapolation without the ρ weights
+        (exact where ρ does not change over the step)."""
+        half, old = self._ns_half.x.array[self._map_v], self._ns_n.x.array[self._map_v]
+        self.v_np1.x.array[:] = 2.0 * half - old
         self.solver.solve()
 
 
