@@ -228,21 +228,11 @@ class SubIterationControl:
     #: units times sqrt(volume).
     increment_floor: float = 1e-8
     #: "none" (plain fixed point), "aitken" (dynamic relaxation of the sweep,
-    #: Irons–Tuck form of Aitken's Δ² on the scaled residual of v, φ, m and B),
-    #: "anderson" (type-II Anderson mixing of the same scaled vectors) or "iqn-ils"
-    #: (the same quasi-Newton update, solved by QR with a filter, that also reuses the
-    #: secant columns of the previous accepted steps)
+    #: Irons–Tuck form of Aitken's Δ² on the scaled residual of v, φ, m and B) or
+    #: "anderson" (type-II Anderson mixing of the same scaled vectors)
     acceleration: str = "none"
-    #: Anderson: the number of previous sweeps whose differences are mixed; IQN-ILS:
-    #: the most columns of the current step (and of each reused step)
+    #: Anderson: the number of previous sweeps whose differences are mixed
     anderson_depth: int = 5
-    #: IQN-ILS: the number of previous accepted steps whose columns are reused (0: none,
-    #: the Anderson update; 2: as few sweeps as 4 on the quick Case 1, with half the columns)
-    reuse_steps: int = 2
-    #: IQN-ILS: the QR2 filter drops a column whose part orthogonal to the newer columns
-    #: is below filter_tol times its norm (0: only exactly dependent columns; 0.5 took
-    #: no fewer sweeps on the quick Case 1)
-    filter_tol: float = 1e-2
     #: relaxation factor of the first sweep with Aitken (1: the plain sweep)
     omega0: float = 1.0
     #: bounds of the Aitken factor
@@ -284,16 +274,12 @@ class SubIterationControl:
             raise ParameterError(f"operators must be 'current' or 'frozen', got {self.operators!r}")
         if not 0.0 <= self.refresh_ratio < 1.0:
             raise ParameterError(f"refresh_ratio must be in [0, 1), got {self.refresh_ratio!r}")
-        if self.acceleration not in ("none", "aitken", "anderson", "iqn-ils"):
+        if self.acceleration not in ("none", "aitken", "anderson"):
             raise ParameterError(
-                f"acceleration must be 'none', 'aitken', 'anderson' or 'iqn-ils', got {self.acceleration!r}"
+                f"acceleration must be 'none', 'aitken' or 'anderson', got {self.acceleration!r}"
             )
         if self.anderson_depth < 1:
             raise ParameterError(f"anderson_depth must be >= 1, got {self.anderson_depth!r}")
-        if self.reuse_steps < 0:
-            raise ParameterError(f"reuse_steps must be >= 0, got {self.reuse_steps!r}")
-        if not 0.0 <= self.filter_tol < 1.0:
-            raise ParameterError(f"filter_tol must be in [0, 1), got {self.filter_tol!r}")
         if not 0 < self.omega_min <= self.omega0 <= self.omega_max:
             raise ParameterError(
                 "0 < omega_min <= omega0 <= omega_max expected, got "

@@ -101,20 +101,13 @@ def _steps_done(out: Path) -> int:
         return 0
 
 
-def _child(
-    out: Path,
-    *,
-    kill_at_write: int | None = None,
-    kill_at_step: int | None = None,
-    delay: float = 0.0,
-    extra: tuple[str, ...] = (),
-) -> int:
+def _child(out: Path, *, kill_at_write: int | None = None, kill_at_step: int | None = None, delay: float = 0.0) -> int:
     """One process on ``out``: a restart if it holds a complete checkpoint, else a fresh
     run (over the remains of one killed before its first checkpoint); SIGKILLed in its
     ``kill_at_write``-th checkpoint file write, or ``delay`` seconds after the time
-    series reached ``kill_at_step`` rows. ``extra``: settings after ``SETS``."""
+    series reached ``kill_at_step`` rows."""
     restart = bool(CheckpointStore(out / "checkpoint", MPI.COMM_SELF).sets())
-    code = CHILD.format(args=(SETS + list(extra), str(out), restart, not restart, kill_at_write))
+    code = CHILD.format(args=(SETS, str(out), restart, not restart, kill_at_write))
     proc = subprocess.Popen([sys.executable, "-c", textwrap.dedent(code)], cwd=ROOT, stderr=subprocess.PIPE,
                             env=dict(os.environ, OMP_NUM_THREADS="1"))  # fmt: skip
     if kill_at_step is not None:
@@ -150,35 +143,6 @@ def test_killed_at_random_moments_ends_as_uninterrupted(tmp_path, reference):
     _assert_same_run(out, reference)
     assert not list((out / "checkpoint").glob(".step*.partial"))
     assert len(CheckpointStore(out / "checkpoint", MPI.COMM_SELF).sets()) == 2
-
-
-#: IQN-ILS reusing the columns of up to 4 steps, checkpoints every 4 steps
-IQN = ("subiterations.acceleration=iqn-ils", "subiterations.reuse_steps=4", "output.checkpoint_every=4")
-
-
-def test_killed_iqn_ils_run_ends_as_uninterrupted(tmp_path, reference):
-    """IQN-ILS carries secant columns from step to step, and a checkpoint does not store
-    them: the run forgets them at each checkpoint, so that a run killed between two
-    checkpoints (at step 6; continued from step 4, with no history) ends as the
-    uninterrupted one to 1e-10. The history matters: the sweeps differ from Anderson's
-    (measured 7 7 7 7 8 7 7 7 7 7 6 6 against 8 8 8 8 8 7 … 7), and a run that does not
-    forget at steps 4 and 8 (one checkpoint at 12) ends elsewhere by more than 1e-10."""
-    ref = tmp_path / "iqn-reference"
-    run(_case(IQN), ref, quiet=True)
-    sweeps = [int(r["subiterations"]) for r in _rows(ref / "timeseries.csv")]
-    assert sweeps != [int(r["subiterations"]) for r in _rows(reference / "timeseries.csv")]
-    assert sweeps[4] > sweeps[3]  # step 5 starts with no history, after the checkpoint of step 4
-    out = tmp_path / "iqn-killed"
-    assert _child(out, kill_at_step=6, extra=IQN) == -signal.SIGKILL
-    assert [s.name for s in CheckpointStore(out / "checkpoint", MPI.COMM_SELF).sets()][0] == "step000000004"
-    for _ in range(2):
-        if _child(out, extra=IQN) == 0:
-            break
-    _assert_same_run(out, ref)
-    unforgetting = tmp_path / "iqn-one-checkpoint"
-    run(_case([*IQN, "output.checkpoint_every=12"]), unforgetting, quiet=True)
-    with pytest.raises(AssertionError):
-        _assert_same_run(unforgetting, ref)
 
 
 def test_damaged_checkpoint_falls_back_to_the_older_set(tmp_path, reference, capfd):

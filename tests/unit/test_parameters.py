@@ -230,10 +230,6 @@ def test_stabilisation_defaults_off():
     [
         ({"acceleration": "broyden"}, "acceleration"),
         ({"acceleration": "anderson", "anderson_depth": 0}, "anderson_depth"),
-        ({"acceleration": "iqn-ils", "reuse_steps": -1}, "reuse_steps"),
-        ({"acceleration": "iqn-ils", "filter_tol": 1.0}, "filter_tol"),
-        ({"acceleration": "iqn-ils", "filter_tol": -1e-3}, "filter_tol"),
-        ({"acceleration": "iqn-ils", "filter_tol": float("nan")}, "filter_tol"),
         ({"omega0": 0.0}, "omega"),
         ({"omega_min": 0.5, "omega0": 0.4}, "omega"),
         ({"omega_max": 0.9}, "omega"),

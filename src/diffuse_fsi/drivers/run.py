@@ -63,7 +63,7 @@ from diffuse_fsi.io.logs import (
     truncate_cuts_log,
 )
 from diffuse_fsi.io.rundir import RunDirectoryError, RunLock, Stopper, clear_run, refuse_existing
-from diffuse_fsi.scheme import IQNILS, ControllerState, SubIterationError, time_steps
+from diffuse_fsi.scheme import ControllerState, SubIterationError, time_steps
 from diffuse_fsi.timing import PhaseTimer
 
 
@@ -126,20 +126,14 @@ class RunState:
     t_row: float = 0.0  # wall_s of a row: the time since the previous row
     stopped: bool = False
     remesh_due: bool = False  # the last step is a remesh step
-    accelerator: IQNILS | None = None  # the IQN-ILS history of the current segment
 
     @property
     def root(self) -> bool:
         return self.comm.rank == 0
 
     def save_checkpoint(self) -> None:
-        """Checkpoint the last accepted step. A restart from it has no IQN-ILS history (it
-        is not checkpointed), so the run that goes on forgets it here too: a restarted
-        run then equals the uninterrupted one."""
         with self.timer("output", "checkpoint"):
             self.saved = (self.step, self.store.save(self.problem, self.step, self.t, asdict(self.controller)))
-        if self.accelerator is not None:
-            self.accelerator.forget()
         self.timings.write(self.step)
 
     def field_writer(self, step: int) -> FieldWriter | None:
@@ -320,14 +314,11 @@ def _advance(state: RunState) -> bool:
 
         driver = MonolithicProblem(state.problem)
     state.remesh_due = False
-    # IQN-ILS: a new history on each mesh (the vectors change), forgotten at each checkpoint
-    state.accelerator = IQNILS.for_control(case.subiterations)
     # should_stop is polled after each recorded step: a remesh step ends the segment
     # (without asking the stopper, which _stop_before_remesh asks instead)
     steps = time_steps(driver, dt=case.time.dt, t_end=state.t_end, t0=state.t, step0=state.step,
                        control=case.subiterations, should_stop=lambda: state.remesh_due or state.stopper(),
-                       controller=state.controller, dt_limit=_courant_cap(case, state.problem),
-                       accelerator=state.accelerator)  # fmt: skip
+                       controller=state.controller, dt_limit=_courant_cap(case, state.problem))  # fmt: skip
     for info in steps:
         _after_step(state, info)
     return state.remesh_due

@@ -15,7 +15,6 @@ Per step (docs/theory/scheme.md)::
         increments()              # ‖z_{κ+1} − z_κ‖ / ‖z_{κ+1}‖ for v, φ, B
         [relax(ω_κ)]              # Aitken: z_{κ+1} ← z_κ + ω_κ (z̃_{κ+1} − z_κ)
         [set_iterate(…)]          # Anderson: z_{κ+1} ← z̃_{κ+1} − ΔG γ_κ
-                                  # (IQN-ILS: also with the columns of earlier steps)
     until all < tol               # or stall at round-off / divergence / max_iter
                                   # [frozen operators: re-factorise on a slow sweep]
     finish_step()                 # extrapolate to t^{n+1}, shift levels
@@ -23,10 +22,7 @@ Per step (docs/theory/scheme.md)::
 The package, from the bottom up (each module imports only those below it and
 :mod:`diffuse_fsi.parameters`):
 
-- ``quasi_newton``: :class:`IQNILS`, interface quasi-Newton with the secant columns
-  of previous steps reused, on a QR2-filtered factorisation updated by Givens rotations
-  (:class:`SecantQR`), all on the problem's global inner product;
-- ``subiteration``: the protocols, Aitken and Anderson acceleration, the loop of one
+- ``fixed_point``: the protocols, Aitken and Anderson acceleration, the loop of one
   attempt (:func:`fixed_point`) and its stopping rule;
 - ``controller``: :class:`StepController`, the Δt and operator decisions between
   attempts and steps (exact retry and hold, cuts, growth with back-off), and its
@@ -36,7 +32,6 @@ The package, from the bottom up (each module imports only those below it and
 """
 
 from diffuse_fsi.scheme.controller import Attempt, ControllerState, StepController
-from diffuse_fsi.scheme.quasi_newton import IQNILS, SecantQR
 from diffuse_fsi.scheme.subiteration import (
     CONVERGED,
     DIVERGED,
@@ -55,7 +50,6 @@ from diffuse_fsi.scheme.stepping import StepInfo, SubIterationError, time_steps
 
 __all__ = [
     "CONVERGED", "DIVERGED", "MAX_ITER", "STALLED", "AcceleratedProblem", "Aitken", "Anderson", "Attempt",
-    "ControllerState", "CoupledProblem", "FixedPointResult", "IQNILS", "RelaxableProblem", "SecantQR",
-    "StepController", "StepInfo",
+    "ControllerState", "CoupledProblem", "FixedPointResult", "RelaxableProblem", "StepController", "StepInfo",
     "SubIterationError", "SweepError", "fixed_point", "time_steps",
 ]  # fmt: skip

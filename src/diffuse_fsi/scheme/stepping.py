@@ -3,10 +3,7 @@
 Each step asks the :class:`~diffuse_fsi.scheme.controller.StepController` for its Δt
 and its attempts, runs :func:`~diffuse_fsi.scheme.subiteration.fixed_point` for each,
 switches the problem between frozen operators and exact sweeps as the attempts say,
-and extrapolates the accepted one (``problem.finish_step()``). With
-``acceleration = "iqn-ils"`` one :class:`~diffuse_fsi.scheme.quasi_newton.IQNILS`
-carries the secant columns from step to step (the caller's, so that it can
-``forget()`` them, or one of its own).
+and extrapolates the accepted one (``problem.finish_step()``).
 """
 
 from __future__ import annotations
@@ -17,7 +14,6 @@ from typing import Any
 
 from diffuse_fsi.parameters import SubIterationControl
 from diffuse_fsi.scheme.controller import Attempt, ControllerState, StepController
-from diffuse_fsi.scheme.quasi_newton import IQNILS
 from diffuse_fsi.scheme.subiteration import CoupledProblem, FixedPointResult, fixed_point
 
 
@@ -113,7 +109,6 @@ def time_steps(
     should_stop: Callable[[], bool] | None = None,
     controller: ControllerState = ControllerState(),  # noqa: B008 (frozen)
     dt_limit: Callable[[], float] | None = None,
-    accelerator: IQNILS | None = None,
 ) -> Iterator[StepInfo]:
     """Advance from ``t0`` to ``t_end`` with steps ``dt``; yield after each step.
 
@@ -147,9 +142,6 @@ def time_steps(
             ``StepInfo.controller`` of the last step; its ``next_dt`` defaults to ``dt``).
         dt_limit: polled before each step (a Courant condition, say); caps the step
             without changing the controller's state.
-        accelerator: with ``control.acceleration = "iqn-ils"``, the history of secant
-            columns to use and extend (None: a new one for this generator). The caller
-            may ``forget()`` it between steps (after a checkpoint: a restart has none).
 
     Yields:
         A record per accepted step (its outcome, and the controller's state after it).
@@ -161,13 +153,11 @@ def time_steps(
     # the problem's switch between frozen operators and exact sweeps (none: no exact retry)
     switch = getattr(problem, "use_frozen_operators", None) if control.operators == "frozen" else None
     ctl = StepController(control, dt, controller, exact_fallback=switch is not None)
-    if accelerator is None:
-        accelerator = IQNILS.for_control(control)
     t, n, tiny = t0, step0, 1e-9 * dt
     while t < t_end - tiny:
         step_dt = ctl.next_dt(t_end - t) if dt_limit is None else ctl.next_dt(dt_limit(), t_end - t)
         first = ctl.attempt_plan(step_dt)
-        result, attempt, sweeps, failures = _attempts(problem, t, n + 1, ctl, first, switch, accelerator)
+        result, attempt, sweeps, failures = _attempts(problem, t, n + 1, ctl, first, switch)
         problem.finish_step()
         t += attempt.dt
         n += 1
@@ -180,21 +170,14 @@ def time_steps(
 
 
 def _attempts(
-    problem: CoupledProblem,
-    t: float,
-    step: int,
-    ctl: StepController,
-    attempt: Attempt,
-    switch: Any,
-    accelerator: IQNILS | None = None,
+    problem: CoupledProblem, t: float, step: int, ctl: StepController, attempt: Attempt, switch: Any
 ) -> tuple[FixedPointResult, Attempt, int, tuple[str, ...]]:
     """Run the attempts of one step, from ``attempt``, until one is accepted.
 
     Returns the accepted result and attempt, the sweeps of all attempts and a line per
     failed one; raises :class:`SubIterationError` when the controller gives up. The
     problem is on exact sweeps (``switch(False, …)``) for the exact attempts and back on
-    frozen operators when the step ends, accepted or not. IQN-ILS columns are reused
-    only between attempts of the same kind of sweep (``attempt.sweeps``).
+    frozen operators when the step ends, accepted or not.
     """
     control = ctl.control
     sweeps, failures = 0, []
@@ -203,9 +186,7 @@ def _attempts(
             switch(False, control.exact_subproblems)
         while True:
             problem.prepare_step(t, attempt.dt)
-            if accelerator is not None:
-                accelerator.use_for(attempt.sweeps)
-            result = fixed_point(problem, control, warm=attempt.warm, accelerator=accelerator)
+            result = fixed_point(problem, control, warm=attempt.warm)
             sweeps += result.iterations
             if result.accepted:
                 return result, attempt, sweeps, tuple(failures)

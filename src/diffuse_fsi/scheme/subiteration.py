@@ -18,11 +18,6 @@ the problem's scaled coordinates, γ_κ minimises ‖f_κ − ΔF γ‖ over the
 differences ΔF = [f_{j+1} − f_j], and z_{κ+1} = g_κ − ΔG γ_κ with ΔG = [g_{j+1} − g_j].
 For an affine sweep in n ≤ m unknowns it is exact after n + 1 mixed sweeps (it is
 equivalent to GMRES there), where Aitken's single factor treats every error mode alike.
-
-IQN-ILS (``acceleration = "iqn-ils"``, :class:`~diffuse_fsi.scheme.quasi_newton.IQNILS`)
-is the same update with the secant columns of the previous accepted steps reused and
-the least-squares problem solved by a filtered QR; its state outlives one call and is
-passed in as ``accelerator``.
 """
 
 from __future__ import annotations
@@ -35,7 +30,6 @@ from typing import Any, Protocol
 import numpy as np
 
 from diffuse_fsi.parameters import SubIterationControl
-from diffuse_fsi.scheme.quasi_newton import IQNILS
 
 
 class CoupledProblem(Protocol):
@@ -223,11 +217,7 @@ def _classify(history: list[float], control: SubIterationControl) -> str | None:
 
 
 def fixed_point(
-    problem: CoupledProblem,
-    control: SubIterationControl,
-    *,
-    warm: bool = False,
-    accelerator: IQNILS | None = None,
+    problem: CoupledProblem, control: SubIterationControl, *, warm: bool = False
 ) -> FixedPointResult:
     """Sub-iterate the sweep CH → B → NS until the stopping rule decides.
 
@@ -246,20 +236,16 @@ def fixed_point(
 
     Between sweeps, with ``operators = "frozen"`` (and ``refresh_ratio > 0``), a sweep
     whose r exceeds ``refresh_ratio`` times the previous one's is followed by
-    ``problem.refresh_operators()``; then Aitken relaxation, Anderson mixing or IQN-ILS
+    ``problem.refresh_operators()``; then Aitken relaxation or Anderson mixing
     (``acceleration``) updates the iterate. The deciding sweep is neither refreshed
-    after nor accelerated; with IQN-ILS its secant column joins the history of an
-    accepted attempt (``accelerator.accept``), and a failed attempt's history is
-    dropped (``accelerator.reject``).
+    after nor accelerated.
 
     Args:
         problem: the problem to sweep; :class:`RelaxableProblem` for Aitken,
-            :class:`AcceleratedProblem` for Anderson and IQN-ILS.
+            :class:`AcceleratedProblem` for Anderson.
         control: the stopping rule, acceleration and operator refresh.
         warm: start from the problem's current iterate instead of the extrapolated
             initial guess (``problem.predict()``).
-        accelerator: with ``acceleration = "iqn-ils"``, the state that carries the
-            columns of the previous steps (None: a fresh one, nothing reused).
 
     Returns:
         The status, the number of sweeps, each sweep's increments and the Aitken factors.
@@ -273,10 +259,6 @@ def fixed_point(
         aitken = Aitken(control.omega0, control.omega_min, control.omega_max, problem.inner)  # type: ignore[attr-defined]
     elif control.acceleration == "anderson":
         anderson = Anderson(control.anderson_depth, problem.inner)  # type: ignore[attr-defined]
-    iqn = None
-    if control.acceleration == "iqn-ils":
-        iqn = accelerator if accelerator is not None else IQNILS.for_control(control)
-        iqn.begin(problem.inner)  # type: ignore[union-attr, attr-defined]
     omegas = aitken.omegas if aitken is not None else []
     frozen = control.operators == "frozen" and control.refresh_ratio > 0.0
     while True:
@@ -286,18 +268,13 @@ def fixed_point(
                 solve()
         except SweepError:
             history.append({"solve_failed": math.inf})
-            if iqn is not None:
-                iqn.reject()
             return FixedPointResult(DIVERGED, len(history), history, control.accept_stall, omegas)
         inc = problem.increments()
         history.append(inc)
         worst.append(max(inc.values()) if inc else 0.0)
         status = _classify(worst, control)
         if status is not None:
-            result = FixedPointResult(status, len(history), history, control.accept_stall, omegas)
-            if iqn is not None:
-                _close(iqn, problem, result.accepted)
-            return result
+            return FixedPointResult(status, len(history), history, control.accept_stall, omegas)
         if frozen and len(worst) >= 2 and worst[-1] > control.refresh_ratio * worst[-2]:
             # the frozen operators no longer contract the sweep well: re-factorise
             problem.refresh_operators()  # type: ignore[attr-defined]
@@ -305,15 +282,3 @@ def fixed_point(
             problem.relax(aitken.factor(problem.sweep_residual()))  # type: ignore[attr-defined]
         elif anderson is not None:
             problem.set_iterate(anderson.update(*problem.iterate_pair()))  # type: ignore[attr-defined]
-        elif iqn is not None:
-            problem.set_iterate(iqn.update(*problem.iterate_pair()))  # type: ignore[attr-defined]
-
-
-def _close(iqn: IQNILS, problem: Any, accepted: bool) -> None:
-    """End an IQN-ILS attempt: an accepted one keeps its columns, the deciding sweep's too."""
-    if not accepted:
-        iqn.reject()
-    elif iqn.f_prev is not None:
-        iqn.accept(*problem.iterate_pair())
-    else:
-        iqn.accept()
