@@ -50,3 +50,14 @@ def run_mpi(code: str, nprocs: int = 2, timeout: float = 900.0) -> object:
 @pytest.fixture
 def mpi_runner():
     return run_mpi
+
+
+def assert_levels_match(parallel: dict, serial: dict, keys, rel: float = 1e-8) -> None:
+    """Convergence-level summaries from ``mpiexec`` (``parallel``: case -> list of dicts)
+    equal the serial results (case -> list of ``LevelResult``): every error in ``keys`` to
+    ``rel`` and the mean sweeps to 0.5."""
+    for name, levels in parallel.items():
+        for r_par, r_ser in zip(levels, serial[name], strict=False):
+            for key in keys:
+                assert r_par[key] == pytest.approx(getattr(r_ser, key), rel=rel), (name, r_par["level"], key)
+            assert r_par["subiterations_mean"] == pytest.approx(r_ser.subiterations_mean, abs=0.5)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 
 import pytest
+from conftest import assert_levels_match
 from mpi4py import MPI
 
 from diffuse_fsi import load_case
@@ -77,11 +78,7 @@ if MPI.COMM_WORLD.rank == 0:
 def test_mpi_matches_serial(serial_results, mpi_runner):
     """The same study on 2 ranks gives the serial errors to relative 1e-8 and the same sub-iteration counts."""
     parallel = mpi_runner(f"LEVELS = {LEVELS!r}\n" + MPI_CODE)
-    for name, levels in parallel.items():
-        for r_par, r_ser in zip(levels, serial_results[name]):
-            for key in KEYS:
-                assert r_par[key] == pytest.approx(getattr(r_ser, key), rel=1e-8), (name, r_par["level"], key)
-            assert r_par["subiterations_mean"] == pytest.approx(r_ser.subiterations_mean, abs=0.5)
+    assert_levels_match(parallel, serial_results, KEYS)
 
 
 # --- the same study with every stabilisation on (consistent: the rates stay) -----

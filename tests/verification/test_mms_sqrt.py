@@ -17,6 +17,7 @@ e_p the absolute L² error of p (p_ref = 0).
 from __future__ import annotations
 
 import pytest
+from conftest import assert_levels_match
 from mpi4py import MPI
 
 from diffuse_fsi import load_case
@@ -115,8 +116,4 @@ if MPI.COMM_WORLD.rank == 0:
 def test_sqrt_conformation_mpi_matches_serial(sqrt_results, mpi_runner):
     """Level 1 of both cases on 2 ranks: the serial errors to relative 1e-8, the same sweeps."""
     parallel = mpi_runner(f"SQRT = {SQRT!r}\nEXTRA = {EXTRA!r}\n" + MPI_CODE)
-    for name, levels in parallel.items():
-        for r_par, r_ser in zip(levels, sqrt_results[name]):
-            for key in KEYS:
-                assert r_par[key] == pytest.approx(getattr(r_ser, key), rel=1e-8), (name, r_par["level"], key)
-            assert r_par["subiterations_mean"] == pytest.approx(r_ser.subiterations_mean, abs=0.5)
+    assert_levels_match(parallel, sqrt_results, KEYS)
