@@ -28,6 +28,9 @@ from typing import Any
 
 # the groups that are the time stepping proper; "compile" is excluded everywhere
 # because it happens inside setup.build and remesh.build (diffuse_fsi.io.logs.Timings)
+# the phases of diffuse_fsi.linalg.LinearSolver: operator assembly, solve with a new
+# operator (factorisation), defect-correction residual and its solve with stored factors
+LINEAR_PHASES = ("assemble", "solve", "residual", "correct")
 STEPPING = ("cahn_hilliard", "elastic_tensor", "navier_stokes", "projection", "scheme", "extrapolation", "mass_correction")
 
 
@@ -57,6 +60,8 @@ def run_cost(directory: Path) -> dict[str, Any]:
         out["s_per_step_mean"] = statistics.fmean(timed)
         out["s_per_step_median"] = statistics.median(timed)
         sim = sum(float(r["dt"]) for r in rows if r.get("wall_s"))
+        wasted = [float(r["wasted_s"]) for r in rows if r.get("wasted_s")]
+        out["wasted_s"] = sum(wasted) if wasted else None  # failed attempts (None: not recorded)
         out["wall_s_per_simulated_s"] = sum(timed) / sim if sim else None
     remesh = directory / "remesh.csv"
     if remesh.exists():
@@ -75,6 +80,10 @@ def run_cost(directory: Path) -> dict[str, Any]:
                 {k: s[k] for k in ("from_step", "to_step", "ranks", "setup_s", "wall_s")} for s in timings["segments"]
             ]
             out["phases_s"] = _phase_totals(timings["phases"])
+            out["subproblems_s"] = {
+                g: {k: v for k, v in timings["phases"][g].items() if k != "compile"}
+                for g in STEPPING[:4] if g in timings["phases"]
+            }
         else:
             out["phases_s_last_segment_only"] = _phase_totals(timings)
     return out
@@ -83,12 +92,12 @@ def run_cost(directory: Path) -> dict[str, Any]:
 def _phase_totals(phases: dict[str, dict[str, float]]) -> dict[str, float]:
     """Seconds per top-level phase: assembly, linear solves and other work of the time
     stepping, then setup, remesh and output."""
-    tot = {"assemble": 0.0, "solve": 0.0, "stepping_other": 0.0}
+    tot = {"assemble": 0.0, "solve": 0.0, "residual": 0.0, "correct": 0.0, "stepping_other": 0.0}
     for group in STEPPING:
         for phase, s in phases.get(group, {}).items():
             if phase == "compile":
                 continue
-            tot[phase if phase in ("assemble", "solve") else "stepping_other"] += s
+            tot[phase if phase in LINEAR_PHASES else "stepping_other"] += s
     for group in ("setup", "remesh", "output"):
         tot[group] = sum(phases.get(group, {}).values())
     return tot
@@ -116,6 +125,8 @@ def main() -> None:
             print(f"  per step: {r['s_per_step_mean']:.3g} s mean, {r['s_per_step_median']:.3g} s median; "
                   f"{r['step_wall_s_sum'] / 60:.1f} min in steps{note}; "
                   f"{r['wall_s_per_simulated_s'] / 3600:.3g} h per simulated second")  # fmt: skip
+        if r.get("wasted_s") is not None:
+            print(f"  failed attempts (controller waste): {r['wasted_s']:.1f} s")
         if "remeshes" in r:
             print(f"  {r['remeshes']} remeshes, {r['remesh_s_mean']:.2f} s each")
         if "wall_s" in r:
@@ -123,6 +134,10 @@ def main() -> None:
                   f"(ranks {', '.join(str(s['ranks']) for s in r['segments'])})")  # fmt: skip
             total = sum(r["phases_s"].values())
             print("  " + ", ".join(f"{k} {100 * v / total:.0f} %" for k, v in r["phases_s"].items() if total))
+            if r["subproblems_s"]:
+                print(f"  {'seconds':<16}" + "".join(f"{k:>10}" for k in LINEAR_PHASES))
+                for g, ph in r["subproblems_s"].items():
+                    print(f"  {g:<16}" + "".join(f"{ph.get(k, 0.0):10.1f}" for k in LINEAR_PHASES))
         elif "phases_s_last_segment_only" in r:
             print("  timings.json of an older version: phases of its last segment only")
     if args.json is not None:

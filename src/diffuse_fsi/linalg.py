@@ -17,6 +17,11 @@ of a matrix assembly and a factorisation. The fixed point of the sub-iteration i
 unchanged: when the increments u_{κ+1} − u_κ = A₀⁻¹ r vanish, so does the residual of
 every sub-problem.
 
+The solver's timer records four phases under its name: ``assemble`` (matrix and
+right-hand side), ``solve`` (the solve with a new operator: factorisation and
+substitution for a direct solver), ``residual`` (the residual vector of a defect
+correction) and ``correct`` (its solve with the stored factors).
+
 With ``row_swap = (a, b)`` the KSP solves the row-permuted system Π A u = Π b, where
 row a_i of Π A is −(row b_i of A) and row b_i is row a_i (Π is a signed permutation,
 built once). For Cahn–Hilliard with a = the m-dofs and b = the φ-dofs of the same
@@ -257,14 +262,14 @@ class LinearSolver:
         self.assemble()
         if self.warm_start and not self.direct:
             self.u.x.petsc_vec.copy(self.x)
-        self._ksp_solve(self.b, "")
+        self._ksp_solve(self.b, "", "solve")
         with self.timer(self.name, "other"):
             self.x.ghostUpdate(addv=PETSc.InsertMode.INSERT, mode=PETSc.ScatterMode.FORWARD)
             fem_petsc.assign(self.x, self.u)
         return self.u
 
-    def _ksp_solve(self, rhs: PETSc.Vec, what: str) -> None:
-        with self.timer(self.name, "solve"):
+    def _ksp_solve(self, rhs: PETSc.Vec, what: str, phase: str) -> None:
+        with self.timer(self.name, phase):
             if self.Pi is not None:
                 self.Pi.mult(rhs, self.rhs)
                 rhs = self.rhs
@@ -277,7 +282,7 @@ class LinearSolver:
     def _correct(self) -> fem.Function:
         """u ← u + A₀⁻¹ (b − A u): the residual of the current forms, the stored factors."""
         r = self.b  # the right-hand side of the last exact solve is not needed again
-        with self.timer(self.name, "assemble"):
+        with self.timer(self.name, "residual"):
             with r.localForm() as loc:
                 loc.set(0.0)
             fem_petsc.assemble_vector(r, self.R)
@@ -288,7 +293,7 @@ class LinearSolver:
             fem_petsc.set_bc(r, self.bcs, x0=self.u.x.petsc_vec, alpha=1.0)
             if self.nullspace is not None:
                 self.nullspace.remove(r)
-        self._ksp_solve(r, " in a defect correction")
+        self._ksp_solve(r, " in a defect correction", "correct")
         self.counts["corrections"] += 1
         with self.timer(self.name, "other"):
             self.u.x.petsc_vec.axpy(1.0, self.x)

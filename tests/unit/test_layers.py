@@ -14,7 +14,7 @@ SRC = Path(__file__).resolve().parents[2] / "src" / "diffuse_fsi"
 #: the layers, lowest first: module names relative to the package (a package name
 #: covers its submodules)
 LAYERS: list[tuple[str, tuple[str, ...]]] = [
-    ("parameters and laws", ("parameters", "materials", "expressions", "timing", "reference", "solver_options")),
+    ("parameters and laws", ("_threads", "parameters", "materials", "expressions", "timing", "reference", "solver_options")),
     ("the case schema", ("config",)),
     ("weak forms, linear algebra, meshes", ("forms", "linalg", "mesh")),
     ("the scheme (Algorithm 1)", ("scheme",)),

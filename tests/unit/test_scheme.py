@@ -543,6 +543,22 @@ class FrozenFake(RefreshingProblem):
         self.subproblems = subproblems
 
 
+def test_failed_attempts_report_their_wall_time(monkeypatch):
+    """``StepInfo.wasted_s`` is the clock time of the step's failed attempts only (a
+    clock that advances by 1 per reading: one failed attempt per step costs 1)."""
+    import itertools
+
+    import diffuse_fsi.scheme.stepping as stepping
+
+    ticks = itertools.count()
+    monkeypatch.setattr(stepping.time, "perf_counter", lambda: float(next(ticks)))
+    control = SubIterationControl(tol=1e-8, max_iter=20, cut_steps=True, operators="frozen")
+    infos = list(time_steps(FrozenFake(), dt=0.5, t_end=1.0, control=control))
+    assert [i.wasted_s for i in infos] == [1.0, 1.0]
+    clean = list(time_steps(FrozenFake(frozen_rate=0.1), dt=0.5, t_end=1.0, control=control))
+    assert [i.wasted_s for i in clean] == [0.0, 0.0] and not any(i.failures for i in clean)
+
+
 def test_failed_frozen_step_is_retried_exactly_before_a_cut():
     """A step whose frozen sweeps diverge is retried once at the same Δt with exact
     sweeps (no cut), and frozen operators are restored for the next step."""

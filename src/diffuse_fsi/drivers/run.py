@@ -14,7 +14,8 @@ Output directory layout::
     timeseries.csv       one row per step: step, t, dt, subiterations (of the accepted attempt),
                          status, cuts, sweeps_total (of every attempt), exact_retry (frozen
                          operators failed), exact_held (exact sweeps from the start, frozen
-                         ones having failed in the steps before), the diagnostics
+                         ones having failed in the steps before), wasted_s (the wall time of
+                         the failed attempts), the diagnostics
                          (diffuse_fsi.diagnostics: mass, centroid, gap, energies, ...),
                          cells, max_speed, max_trB, and wall_s (the wall time since the
                          previous row)

@@ -28,11 +28,12 @@ def step_columns(info: Any) -> dict[str, Any]:
     """The scheme's columns of a ``timeseries.csv`` row, from a ``StepInfo``: step, t,
     dt, subiterations (of the accepted attempt), status, cuts, and the cost of failed
     attempts (cut steps, the exact retry of frozen operators): sweeps_total,
-    exact_retry, exact_held."""
+    exact_retry, exact_held, wasted_s (their wall time)."""
     return {
         "step": info.step, "t": info.t, "dt": info.dt, "subiterations": info.subiterations,
         "status": info.status, "cuts": info.cuts, "sweeps_total": info.sweeps_total,
         "exact_retry": int(info.exact_retry), "exact_held": int(info.exact_held),
+        "wasted_s": info.wasted_s,
     }  # fmt: skip
 
 

@@ -8,6 +8,7 @@ and extrapolates the accepted one (``problem.finish_step()``).
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any
@@ -55,6 +56,7 @@ class StepInfo:
         exact_retry: frozen operators failed at this Δt and exact sweeps were used.
         exact_held: exact sweeps from the start: frozen ones failed in the steps before.
         failures: each failed attempt: Δt, operators, outcome, sweeps, last increments.
+        wasted_s: the wall time of the failed attempts (the controller's waste).
         controller: the step controller's state after this step (a restart continues
             with it).
     """
@@ -71,6 +73,7 @@ class StepInfo:
     exact_held: bool = False
     failures: tuple[str, ...] = ()
     controller: ControllerState = ControllerState()
+    wasted_s: float = 0.0
 
     @property
     def next_dt(self) -> float | None:
@@ -157,39 +160,41 @@ def time_steps(
     while t < t_end - tiny:
         step_dt = ctl.next_dt(t_end - t) if dt_limit is None else ctl.next_dt(dt_limit(), t_end - t)
         first = ctl.attempt_plan(step_dt)
-        result, attempt, sweeps, failures = _attempts(problem, t, n + 1, ctl, first, switch)
+        result, attempt, sweeps, failures, wasted = _attempts(problem, t, n + 1, ctl, first, switch)
         problem.finish_step()
         t += attempt.dt
         n += 1
         ctl.on_success(result)
         yield StepInfo(n, t, attempt.dt, result.iterations, result.status, result.last, cuts=attempt.cuts,
                        sweeps_total=sweeps, exact_retry=attempt.exact_retry, exact_held=attempt.held,
-                       failures=failures, controller=ctl.state)  # fmt: skip
+                       failures=failures, controller=ctl.state, wasted_s=wasted)  # fmt: skip
         if should_stop is not None and should_stop():
             return
 
 
 def _attempts(
     problem: CoupledProblem, t: float, step: int, ctl: StepController, attempt: Attempt, switch: Any
-) -> tuple[FixedPointResult, Attempt, int, tuple[str, ...]]:
+) -> tuple[FixedPointResult, Attempt, int, tuple[str, ...], float]:
     """Run the attempts of one step, from ``attempt``, until one is accepted.
 
-    Returns the accepted result and attempt, the sweeps of all attempts and a line per
-    failed one; raises :class:`SubIterationError` when the controller gives up. The
+    Returns the accepted result and attempt, the sweeps of all attempts, a line per
+    failed one and the wall time of the failed ones; raises :class:`SubIterationError` when the controller gives up. The
     problem is on exact sweeps (``switch(False, …)``) for the exact attempts and back on
     frozen operators when the step ends, accepted or not.
     """
     control = ctl.control
-    sweeps, failures = 0, []
+    sweeps, failures, wasted = 0, [], 0.0
     try:
         if attempt.exact:
             switch(False, control.exact_subproblems)
         while True:
+            t0 = time.perf_counter()
             problem.prepare_step(t, attempt.dt)
             result = fixed_point(problem, control, warm=attempt.warm)
             sweeps += result.iterations
             if result.accepted:
-                return result, attempt, sweeps, tuple(failures)
+                return result, attempt, sweeps, tuple(failures), wasted
+            wasted += time.perf_counter() - t0
             incs = " ".join(f"{k}={v:.2e}" for k, v in result.last.items())
             failures.append(
                 f"dt={attempt.dt:.4g} {attempt.sweeps}: {result.status} after {result.iterations} sweeps ({incs})"
