@@ -80,8 +80,9 @@ def main() -> None:
     solves = {
         s.name: {k: (s.counts[k] - counts0[s.name][k]) / args.steps for k in s.counts} for s in problem.solvers()
     }
-    solve = timer.total("solve") / args.steps
-    assemble = timer.total("assemble") / args.steps
+    # operator solves and defect corrections; operator and residual assemblies
+    solve = (timer.total("solve") + timer.total("correct")) / args.steps
+    assemble = (timer.total("assemble") + timer.total("residual")) / args.steps
     per_step = wall / args.steps
     out = {
         "case": what,
@@ -118,11 +119,12 @@ def main() -> None:
               f"({out['time_per_subiteration_s']:.3f} s each), {cuts} cuts")  # fmt: skip
         print(f"  solve {out['fraction_solve']:.1%}  assemble {out['fraction_assemble']:.1%}  "
               f"other {out['fraction_other']:.1%}")  # fmt: skip
-        print(f"  {'sub-problem':<16} {'assemble':>9} {'solve':>9} {'other':>9}   (s per step)")
+        cols = ("assemble", "solve", "residual", "correct")
+        print(f"  {'sub-problem':<16}" + "".join(f"{c:>10}" for c in cols) + f"{'other':>10}   (s per step)")
         for group in sorted(phases):
             ph = phases[group]
-            print(f"  {group:<16} {ph.get('assemble', 0):9.4f} {ph.get('solve', 0):9.4f} "
-                  f"{ph.get('other', 0) + ph.get('increments', 0):9.4f}")  # fmt: skip
+            print(f"  {group:<16}" + "".join(f"{ph.get(c, 0):10.4f}" for c in cols)
+                  + f"{ph.get('other', 0) + ph.get('increments', 0):10.4f}")  # fmt: skip
         print("  solves per step: " + ", ".join(
             f"{name} {c['exact']:.2f} exact + {c['corrections']:.2f} corrections" for name, c in solves.items()
         ))  # fmt: skip

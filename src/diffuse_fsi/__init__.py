@@ -16,11 +16,10 @@ A case is a frozen :class:`Case` (TOML mirrored by dataclasses); change a value 
 ``dataclasses.replace`` or pass ``--set``-style overrides to :func:`load_case`.
 This package imports ``mpi4py.MPI`` first (DOLFINx needs MPI initialised before it).
 
-Importing it sets ``OPENBLAS_NUM_THREADS=1`` unless the environment sets it: PETSc's
-OpenBLAS otherwise starts a thread per core in every MPI rank, and on 2 ranks of a
-2-core machine the oversubscribed factorisations made a step of the medium Case 1
-twice as slow (docs/parallel.md). Set it yourself before importing DOLFINx when
-DOLFINx is imported first.
+Importing it sets ``OPENBLAS_NUM_THREADS=1`` unless the environment sets it: NumPy's
+OpenBLAS otherwise runs a thread per core in every MPI rank, and on 2 ranks of a
+2-core machine the oversubscribed cores made the medium Case 1 twice as slow
+(docs/parallel.md). A script that imports NumPy or DOLFINx first sets it itself.
 """
 
 from __future__ import annotations
@@ -31,7 +30,7 @@ from typing import TYPE_CHECKING, Any, Sequence
 
 from mpi4py import MPI
 
-from diffuse_fsi import _threads  # noqa: F401  (before anything loads PETSc's OpenBLAS)
+from diffuse_fsi import _threads  # noqa: F401  (before anything loads NumPy's OpenBLAS)
 from diffuse_fsi.config import Body, Case, ConfigError, Domain, MeshRefinement, Output, Time, Wall, dump_toml
 from diffuse_fsi.drivers.run import NonFiniteStateError, RunSummary, run
 from diffuse_fsi.parameters import (
