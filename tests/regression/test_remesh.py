@@ -135,6 +135,41 @@ def test_restart_across_a_remesh_equals_uninterrupted(tmp_path):
     assert timings["phases"]["remesh"]["transfer"] > 0.0 and timings["phases"]["setup"]["restart_load"] > 0.0
 
 
+@pytest.mark.parametrize("how", ["end_time", "stop_file"])
+def test_stop_at_a_remesh_step_restarts_as_uninterrupted(tmp_path, how, monkeypatch):
+    """A run that ends at a remesh step (step 4 of remesh_every = 2) by ``--end-time``
+    or by a STOP file remeshes before its last checkpoint; the restart then takes the
+    uninterrupted run's steps (same cells, time series to 1e-10)."""
+    case = _case(["time.end=0.0012"])
+    run(case, tmp_path / "full", quiet=True)
+    part = tmp_path / "part"
+    if how == "end_time":
+        run(case, part, end_time=0.0008, quiet=True)
+    else:
+        from diffuse_fsi.io import rundir
+
+        real = rundir.Stopper.__call__
+
+        def stop_at_step_4(self):  # the STOP file appears during step 4
+            if (part / "timeseries.csv").exists() and len(_rows(part / "timeseries.csv")) >= 4:
+                (part / "STOP").touch()
+            return real(self)
+
+        monkeypatch.setattr(rundir.Stopper, "__call__", stop_at_step_4)
+        summary = run(case, part, quiet=True)
+        monkeypatch.undo()
+        assert summary.stopped and summary.steps == 4
+    assert [r["step"] for r in _rows(part / "remesh.csv")] == ["2", "4"]
+    run(case, part, restart=True, quiet=True)
+    a, b = _rows(tmp_path / "full" / "timeseries.csv"), _rows(part / "timeseries.csv")
+    assert [r["step"] for r in b] == [str(i) for i in range(1, 7)]
+    for ra, rb in zip(a, b):
+        assert ra["cells"] == rb["cells"]
+        for key in ("mass", "centroid_y", "velocity_y", "kinetic_energy"):
+            assert float(rb[key]) == pytest.approx(float(ra[key]), rel=1e-10, abs=1e-14), (ra["step"], key)
+    assert [r["step"] for r in _rows(part / "remesh.csv")] == ["2", "4"]
+
+
 @pytest.mark.parametrize(
     "sets, match",
     [(["mesh.remesh_every=-1"], "remesh_every"), (["mesh.band_h=0"], "remesh_every needs")],

@@ -15,6 +15,7 @@ import pytest
 from diffuse_fsi.cases import builtin_case_files
 from diffuse_fsi.config import load_case
 from diffuse_fsi.drivers.run import run
+from diffuse_fsi.io.checkpoint import CheckpointError
 
 COARSE = [
     "domain.cells=[12, 12]", "mesh.boxes=[]", "mesh.band_h=0", "mesh.remesh_every=0", "physics.eps=0.1", "time.dt=2e-4",
@@ -155,8 +156,20 @@ def test_restart_on_a_changed_mesh_is_refused(tmp_path):
     run(case, tmp_path / "r", quiet=True)
     finer = load_case(builtin_case_files()["falling-ball-case1"],
                       COARSE + ["time.end=0.0008", "domain.cells=[14, 14]"])  # fmt: skip
-    with pytest.raises(ValueError, match="does not match this mesh"):
+    with pytest.raises(CheckpointError, match="does not match this mesh"):
         run(finer, tmp_path / "r", restart=True, quiet=True)
+
+
+def test_restart_that_changes_the_conformation_is_refused(tmp_path):
+    """A checkpoint holds B or its square root b (the same arrays): a restart with the
+    other ``physics.conformation`` would read one as the other, so it is refused, and
+    the message names the key."""
+    case = load_case(builtin_case_files()["falling-ball-case1"], COARSE + ["time.end=0.0004"])
+    run(case, tmp_path / "r", quiet=True)
+    other = load_case(builtin_case_files()["falling-ball-case1"],
+                      COARSE + ["time.end=0.0008", 'physics.conformation="sqrt"'])  # fmt: skip
+    with pytest.raises(CheckpointError, match=r"physics.conformation: .* holds 'B', the case asks for 'sqrt'"):
+        run(other, tmp_path / "r", restart=True, quiet=True)
 
 
 def test_courant_cap_limits_the_step(tmp_path):

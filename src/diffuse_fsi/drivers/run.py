@@ -194,8 +194,10 @@ def _run(case: Case, out: Path, *, restart: bool, end_time: float | None, quiet:
     state = _setup(case, out, restart=restart, end_time=end_time, quiet=quiet, comm=comm)
     try:
         _start(state)
-        while _advance(state) and not _stop_before_remesh(state):
+        while _advance(state):
             _remesh_now(state)
+            if _stop_after_remesh(state):
+                break
         state.stopped = state.stopped or state.stopper.flag or state.t < state.t_end - 1e-9 * case.time.dt
     except SubIterationError as exc:
         state.save_checkpoint()  # the last accepted state
@@ -316,7 +318,7 @@ def _advance(state: RunState) -> bool:
         driver = MonolithicProblem(state.problem)
     state.remesh_due = False
     # should_stop is polled after each recorded step: a remesh step ends the segment
-    # (without asking the stopper, which _stop_before_remesh asks instead)
+    # (without asking the stopper, which _stop_after_remesh asks after the remesh)
     steps = time_steps(driver, dt=case.time.dt, t_end=state.t_end, t0=state.t, step0=state.step,
                        control=case.subiterations, should_stop=lambda: state.remesh_due or state.stopper(),
                        controller=state.controller, dt_limit=_courant_cap(case, state.problem))  # fmt: skip
@@ -358,10 +360,12 @@ def _after_step(state: RunState, info: Any) -> None:
 
 
 def _remesh_due(state: RunState) -> bool:
-    """A remesh after this step: every ``mesh.remesh_every`` steps (not at the end), and
-    with ``mesh.remesh_distance`` only once the interface has moved that far from where
-    the band was built."""
-    m, t_end = state.case.mesh, state.t_end - 1e-9 * state.case.time.dt
+    """A remesh after this step: every ``mesh.remesh_every`` steps, and with
+    ``mesh.remesh_distance`` only once the interface has moved that far from where the
+    band was built. Not at the case's end time; at an earlier ``--end-time`` it is
+    done, so that a restart from there continues as the uninterrupted run."""
+    m = state.case.mesh
+    t_end = max(state.t_end, state.case.time.end) - 1e-9 * state.case.time.dt
     if not m.remesh_every or state.step % m.remesh_every or state.t >= t_end:
         return False
     if m.remesh_distance <= 0:
@@ -422,14 +426,12 @@ def _write_fields(state: RunState, dt: float) -> None:
                 state.snap_done.add(s)
 
 
-def _stop_before_remesh(state: RunState) -> bool:
-    """At a remesh step a stop (STOP file, SIGINT) ends the run there, checkpointed on
-    the mesh it ran on, before the remesh."""
+def _stop_after_remesh(state: RunState) -> bool:
+    """At a remesh step a stop (STOP file, SIGINT) ends the run after the remesh: the
+    final checkpoint is on the new mesh, so a restart continues as the uninterrupted
+    run does."""
     if not state.stopper():
         return False
-    if state.bar is not None:
-        state.bar.update(1)
-    state.save_checkpoint()
     state.stopped = True
     return True
 

@@ -195,6 +195,7 @@ class CheckpointSet:
                 arrays[f"{group}_{key}"] = levels[key].x.array
                 portable[f"{group}_{key}"] = levels[key].x.array[:n_owned]
         meta = {"step": step, "t": t, "dt_prev": problem.dt_prev, "mass_target": problem.mass_target,
+                "conformation": problem.state.physics.conformation,
                 **meta, "key_origin": origin, "key_quantum": quantum}  # fmt: skip
         written = {}
         points = problem.mesh_points
@@ -239,6 +240,7 @@ class CheckpointSet:
         if choice is None:
             raise CheckpointError(f"no checkpoint files in {self.dir}")
         kind, size = choice[2].split(":")
+        self._check_variable(problem, self._file() if kind == "exact" else self._portable(0, int(size)))
         if kind == "exact":
             meta = self._load_exact(problem)
         else:
@@ -247,8 +249,20 @@ class CheckpointSet:
         problem.mass_target = meta["mass_target"]
         return meta
 
-    def _mismatch(self, what: str) -> ValueError:
-        return ValueError(
+    def _check_variable(self, problem: Any, path: Path) -> None:
+        """Refuse a checkpoint of the other variable of (m5): B, or its square root b
+        (``physics.conformation``; checkpoints of older versions do not say)."""
+        with np.load(path) as data:
+            saved = json.loads(str(data["meta"])).get("conformation")
+        wanted = problem.state.physics.conformation
+        if saved is not None and saved != wanted:
+            raise CheckpointError(
+                f"physics.conformation: the checkpoint in {self.dir} holds {saved!r}, the case asks for "
+                f"{wanted!r}; a restart cannot change the variable of (m5)"
+            )
+
+    def _mismatch(self, what: str) -> CheckpointError:
+        return CheckpointError(
             f"checkpoint in {self.dir} does not match this mesh ({what}): was the case changed, "
             "or was the checkpoint written by a version that meshed differently?"
         )
