@@ -60,9 +60,10 @@ def build_parser() -> argparse.ArgumentParser:
     _add_run(sub)
     _add_study(sub)
     tab = sub.add_parser("tabulate", help="the eps-study table and plot from existing run directories",
-                         description="Write OUT/study.csv, study.json and study.png from existing run directories.")
+                         description=("Write OUT/study.csv, study.json, eps_convergence.json and study.png from existing "
+                                      "run directories."))
     tab.add_argument("dirs", nargs="+", metavar="DIR")
-    tab.add_argument("--out", required=True, help="where study.csv, study.json, study.png go")
+    tab.add_argument("--out", required=True, help="where study.csv, study.json, eps_convergence.json, study.png go")
     plot = sub.add_parser("plot", help="rebuild the figures of a run directory from its files", description=(
         "Rebuild DIR/figures/*.png (time series, phi snapshots, streamlines) from DIR's files alone."))
     plot.add_argument("dir")
@@ -108,7 +109,8 @@ def _add_study(sub: Any) -> None:
                         description=(
         "Run a case once per interface width eps into OUT/eps_<eps>/ (a run directory each) and write "
         "OUT/study.csv, study.json (contact time, reversal, smallest gap, rebound, final position, drift of "
-        "int(phi)) and study.png. An existing study is continued with --continue or replaced with "
+        "int(phi)), eps_convergence.json (per observable: change per halving of eps, observed order, "
+        "Richardson limit) and study.png. An existing study is continued with --continue or replaced with "
         "--overwrite."))  # fmt: skip
     st.add_argument("case", help="built-in case name or path to a case .toml")
     st.add_argument("--eps", required=True, help="comma-separated interface widths, e.g. 0.02,0.01,0.005")
@@ -217,7 +219,7 @@ def _cmd_study(args: argparse.Namespace) -> int:
             scale.append((key.strip(), float(c)))
         except ValueError:
             raise CLIError(f"--scale {text!r}: expected KEY=number") from None
-    from diffuse_fsi.drivers.study import eps_overrides, format_table, holds_study, run_study
+    from diffuse_fsi.drivers.study import eps_overrides, format_table, holds_study, print_convergence, run_study
 
     try:  # every case of the study is validated before the first is run
         cases = [load_builtin_or_file(args.case, eps_overrides(e, scale, args.set), args.preset) for e in eps_values]
@@ -233,20 +235,22 @@ def _cmd_study(args: argparse.Namespace) -> int:
                       overwrite=args.overwrite)  # fmt: skip
     if MPI.COMM_WORLD.rank == 0:
         print(format_table(table))
-        print(f"wrote {out}/study.csv, study.json, study.png")
+        print_convergence(out)
+        print(f"wrote {out}/study.csv, study.json, eps_convergence.json, study.png")
     return 0
 
 
 def _cmd_tabulate(args: argparse.Namespace) -> int:
     from diffuse_fsi.config import ConfigError
-    from diffuse_fsi.drivers.study import format_table, tabulate_runs
+    from diffuse_fsi.drivers.study import format_table, print_convergence, tabulate_runs
 
     try:
         table = tabulate_runs([Path(d) for d in args.dirs], Path(args.out))
     except (FileNotFoundError, ConfigError) as exc:
         raise CLIError(str(exc)) from None
     print(format_table(table))
-    print(f"wrote {args.out}/study.csv, study.json, study.png")
+    print_convergence(Path(args.out))
+    print(f"wrote {args.out}/study.csv, study.json, eps_convergence.json, study.png")
     return 0
 
 
@@ -275,7 +279,7 @@ def _cmd_convergence(args: argparse.Namespace) -> int:
     if not case.manufactured.solution:
         raise CLIError(f"{args.case}: not a manufactured case (it sets no manufactured.solution); try mms-case1")
     out = Path(args.out) if args.out else Path("results") / case.case.name
-    if (out / "convergence.json").exists() and not args.overwrite:
+    if (out / "eps_convergence.json").exists() and not args.overwrite:
         raise CLIError(f"{out} already holds a convergence study: replace it with --overwrite (or choose --out)")
 
     from diffuse_fsi.drivers.convergence import format_table, study, write_outputs

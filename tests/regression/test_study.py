@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import subprocess
 import sys
 
 import pytest
 
-from diffuse_fsi.drivers.study import contact_metrics
+from diffuse_fsi.drivers.study import common_window, contact_metrics, eps_convergence, format_convergence
 
 
 def _rows(ts, ys, gaps, vys=None):
@@ -64,6 +65,54 @@ def test_reversal_is_the_contact_when_a_film_keeps_the_gap_open():
     assert m["rebound_height"] == pytest.approx(0.02)
 
 
+def test_eps_convergence_recovers_order_and_limit():
+    """Q(ε) = Q₀ + C εᵖ on ε = 0.02, 0.01, 0.005 (given in another order): the changes per
+    halving, the differences to the finest, the order p and the limit Q₀ exactly; an
+    observable whose differences change sign has no order; a missing value is skipped."""
+    def q(e, q0, c, p):
+        return q0 + c * e**p
+
+    table = [{"eps": e, "max_fall_speed": q(e, 25.0, -200.0, 1.0), "reversal_time": q(e, 0.037, 8.0, 2.0),
+              "rebound_height": {0.02: 0.0, 0.01: 0.0103, 0.005: 0.0156}[e], "min_gap": None if e == 0.005 else e}
+             for e in (0.01, 0.005, 0.02)]  # fmt: skip
+    conv = {c["observable"]: c for c in eps_convergence(table, ["max_fall_speed", "reversal_time", "rebound_height", "min_gap"])}
+    fall = conv["max_fall_speed"]
+    assert fall["eps"] == [0.02, 0.01, 0.005]
+    assert fall["changes"] == pytest.approx([(23.0 - 21.0) / 21.0, (24.0 - 23.0) / 23.0])
+    assert fall["to_finest"] == pytest.approx([(21.0 - 24.0) / 24.0, (23.0 - 24.0) / 24.0, 0.0])
+    assert fall["order"] == pytest.approx(1.0) and fall["limit"] == pytest.approx(25.0)
+    rev = conv["reversal_time"]
+    assert rev["order"] == pytest.approx(2.0) and rev["limit"] == pytest.approx(0.037)
+    rise = conv["rebound_height"]  # grows by 0.0103, then by 0.0053: order 0.96, limit 0.0213
+    assert rise["changes"][0] is None and rise["changes"][1] == pytest.approx(0.0053 / 0.0103)
+    assert rise["order"] == pytest.approx(math.log2(0.0103 / 0.0053))
+    assert conv["min_gap"]["eps"] == [0.02, 0.01] and conv["min_gap"]["order"] is None
+    bounce = eps_convergence([{"eps": 0.02, "q": 1.0}, {"eps": 0.01, "q": 2.0}, {"eps": 0.005, "q": 1.5}], ["q"])[0]
+    assert bounce["order"] is None and bounce["limit"] is None
+    text = format_convergence(eps_convergence(table, ["max_fall_speed"]))
+    assert "21 / 23 / 24" in text and "+9.5 %, +4.3 %" in text and "order 1.00, limit 25" in text
+
+
+def test_members_are_compared_over_the_time_all_ran(tmp_path):
+    """A member stopped at t = 2 is compared with one that ran to t = 4 over t <= 2: the
+    other's lowest point, rebound and final state up to t = 2, not at its end."""
+    table = []
+    for name, n, eps in (("full", 5, 0.02), ("part", 3, 0.01)):
+        rows = _rows([0, 1, 2, 3, 4][:n], [1.0, 0.5, 0.6, 0.2, 0.3][:n], [0.8, 0.3, 0.4, 0.05, 0.1][:n],
+                     [0.0, -0.5, 0.1, -0.4, 0.0][:n])  # fmt: skip
+        (tmp_path / name).mkdir()
+        with open(tmp_path / name / "timeseries.csv", "w", newline="") as fh:
+            w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+            w.writeheader()
+            w.writerows(rows)
+        table.append({"eps": eps, "h_contact": 0.01, "dir": str(tmp_path / name), **contact_metrics(rows, 0.01)})
+    assert table[0]["lowest_centroid_y"] == 0.2 and table[0]["final_centroid_y"] == 0.3
+    full, part = common_window(table)
+    assert full["t_end"] == part["t_end"] == 2
+    assert full["lowest_centroid_y"] == 0.5 and full["rebound_height"] == pytest.approx(0.1)
+    assert full["final_centroid_y"] == 0.6 and part == table[1]
+
+
 def test_study_cli_end_to_end(tmp_path):
     """Two ε on a coarse mesh, two steps each: a table row per ε, the mesh scaled with ε."""
     out = tmp_path / "study"
@@ -83,6 +132,11 @@ def test_study_cli_end_to_end(tmp_path):
             text = fh.read()
         assert f"band_width = {2.0 * row['eps']!r}" in text
     assert (out / "study.png").exists()
+    conv = json.loads((out / "eps_convergence.json").read_text())
+    assert conv["t_window"] == pytest.approx(0.0004)
+    fall = next(c for c in conv["observables"] if c["observable"] == "max_fall_speed")
+    assert fall["values"] == [row["max_fall_speed"] for row in table] and len(fall["changes"]) == 1
+    assert "max_fall_speed:" in proc.stdout
     with open(out / "study.csv", newline="") as fh:
         assert len(list(csv.DictReader(fh))) == 2
     # the same table from the run directories (listed in another order), as for runs

@@ -8,7 +8,10 @@ For each ε the case is run (``drivers.run.run``) into ``OUT/eps_<ε>/`` with
 ``physics.eps = ε`` and each ``--scale KEY=c`` setting ``KEY = c·ε``; then
 ``OUT/study.csv`` / ``study.json`` tabulate, per ε (see :func:`contact_metrics`):
 first contact time, lowest centroid height, rebound height, final position, ∫φ drift,
-and ``OUT/study.png`` plots centroid height and gap over time. Finished runs are
+``OUT/eps_convergence.json`` how each of them converges as ε shrinks over the time all
+members ran (change per halving, observed order, Richardson limit: :func:`common_window`,
+:func:`eps_convergence`), and ``OUT/study.png``
+plots centroid height and gap over time. Finished runs are
 reused (their ``timeseries.csv`` is read), so an interrupted study continues.
 ``diffuse-fsi tabulate DIR... --out OUT`` (:func:`tabulate_runs`) builds the same
 table and plot from run directories made by hand (say, continued with another Δt).
@@ -200,6 +203,9 @@ def tabulate_runs(dirs: Sequence[Path], out: Path) -> list[dict[str, Any]]:
 def write_outputs(out: Path, table: list[dict[str, Any]]) -> None:
     out.mkdir(parents=True, exist_ok=True)
     (out / "study.json").write_text(json.dumps(table, indent=2))
+    window = common_window(table)
+    conv = {"t_window": min((row["t_end"] for row in window), default=None), "observables": eps_convergence(window)}
+    (out / "eps_convergence.json").write_text(json.dumps(conv, indent=2))
     keys = sorted({k for row in table for k in row}, key=lambda k: (k != "eps", k))
     with open(out / "study.csv", "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=keys)
@@ -229,6 +235,91 @@ def write_outputs(out: Path, table: list[dict[str, Any]]) -> None:
     fig.tight_layout()
     fig.savefig(out / "study.png", dpi=130)
     plt.close(fig)
+
+
+#: the observables whose convergence in ε the study reports
+CONVERGENCE_KEYS = ("max_fall_speed", "reversal_time", "lowest_centroid_y", "min_gap", "rebound_height",
+                    "final_centroid_y")  # fmt: skip
+
+
+def eps_convergence(table: Sequence[dict[str, Any]], keys: Sequence[str] = CONVERGENCE_KEYS) -> list[dict[str, Any]]:
+    """How each observable converges as ε shrinks, from the members of a study.
+
+    With the members ordered by decreasing ε, per observable Q: the relative change
+    from each member to the next (``changes``, (Q(ε_{i+1}) − Q(ε_i))/|Q(ε_i)|), and the
+    relative difference of each member from the finest (``to_finest``). With three
+    members or more, from the last three: the observed order p of Q(ε) = Q₀ + C εᵖ,
+    p = log(d₁/d₂)/log(r) for the two last differences d₁, d₂ of one sign at the common
+    ratio r of the widths, and the Richardson estimate Q₀ = Q_finest + d₂/(rᵖ − 1)
+    (``order`` and ``limit`` None where the differences change sign or shrink by
+    nothing). A member without the observable (a run stopped before it) is left out."""
+    rows = sorted(table, key=lambda row: -row["eps"])
+    out = []
+    for key in keys:
+        pts = [(row["eps"], row[key]) for row in rows if row.get(key) is not None]
+        entry: dict[str, Any] = {"observable": key, "eps": [e for e, _ in pts], "values": [q for _, q in pts]}
+        entry["changes"] = [(b - a) / abs(a) if a else None for (_, a), (_, b) in zip(pts, pts[1:])]
+        finest = pts[-1][1] if pts else None
+        entry["to_finest"] = [(q - finest) / abs(finest) if finest else None for _, q in pts]
+        entry["order"], entry["limit"] = _richardson(pts[-3:]) if len(pts) >= 3 else (None, None)
+        out.append(entry)
+    return out
+
+
+def common_window(table: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The members' metrics over the time they all ran, [0, the earliest ``t_end``]: a
+    member stopped early (say at t = 0.042) is compared with the others up to there,
+    not with their final state. Members without a time series are left out."""
+    rows = {row["dir"]: _read(Path(row["dir"]) / "timeseries.csv") for row in table if "t_end" in row}
+    if not rows:
+        return []
+    t_common = min(row["t_end"] for row in table if row["dir"] in rows)
+    out = []
+    for row in table:
+        if row["dir"] not in rows:
+            continue
+        if row["t_end"] <= t_common:
+            out.append(dict(row))
+            continue
+        kept = [r for r in rows[row["dir"]] if float(r["t"]) <= t_common * (1.0 + 1e-9)]
+        out.append({**row, **contact_metrics(kept, row["h_contact"])})
+    return out
+
+
+def _richardson(pts: Sequence[tuple[float, float]]) -> tuple[float | None, float | None]:
+    (e0, q0), (e1, q1), (e2, q2) = pts
+    r = e0 / e1
+    d1, d2 = q1 - q0, q2 - q1
+    if abs(r - e1 / e2) > 1e-6 * r or r <= 1.0 or d1 * d2 <= 0 or abs(d2) >= abs(d1):
+        return None, None
+    p = math.log(d1 / d2) / math.log(r)
+    return p, q2 + d2 / (r**p - 1.0)
+
+
+def format_convergence(conv: Sequence[dict[str, Any]]) -> str:
+    """The per-observable convergence of :func:`eps_convergence` as text: the values by
+    decreasing ε, the change per step in ε, the observed order and the limit."""
+
+    def pct(v: float | None) -> str:
+        return "-" if v is None else f"{100.0 * v:+.1f} %"
+
+    lines = []
+    for c in conv:
+        if not c["values"]:
+            continue
+        values = " / ".join(f"{q:.4g}" for q in c["values"])
+        changes = ", ".join(pct(d) for d in c["changes"]) or "-"
+        tail = "" if c["order"] is None else f"; order {c['order']:.2f}, limit {c['limit']:.4g}"
+        lines.append(f"{c['observable']:>18}: {values} (change per step in eps: {changes}{tail})")
+    return "\n".join(lines)
+
+
+def print_convergence(out: Path) -> None:
+    """Print ``OUT/eps_convergence.json`` (as :func:`write_outputs` wrote it)."""
+    conv = json.loads((Path(out) / "eps_convergence.json").read_text())
+    if conv["t_window"] is not None:
+        print(f"convergence in eps over t <= {conv['t_window']:.4g}:")
+        print(format_convergence(conv["observables"]))
 
 
 def format_table(table: list[dict[str, Any]]) -> str:
