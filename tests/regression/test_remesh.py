@@ -41,6 +41,15 @@ def _l2(problem, expr) -> float:
     return math.sqrt(problem.comm.allreduce(fem.assemble_scalar(form), op=MPI.SUM))
 
 
+def _assert_same_steps(a: list[dict[str, str]], b: list[dict[str, str]], n: int) -> None:
+    """Time series ``b`` has steps 1..n with the cells and state of ``a`` (to 1e-10)."""
+    assert [r["step"] for r in b] == [str(i) for i in range(1, n + 1)]
+    for ra, rb in zip(a, b):
+        assert ra["cells"] == rb["cells"]
+        for key in ("mass", "centroid_y", "velocity_y", "kinetic_energy"):
+            assert float(rb[key]) == pytest.approx(float(ra[key]), rel=1e-10, abs=1e-14), (ra["step"], key)
+
+
 def test_transfer_keeps_mass_and_smooth_fields():
     """A smooth φ (and v, B) on the initial mesh, moved to a mesh refined around a
     shifted interface: ∫φ equal to round-off after the correction (on levels n
@@ -117,11 +126,7 @@ def test_restart_across_a_remesh_equals_uninterrupted(tmp_path):
                                    "step 5: dt cut 1 time(s) to 1e-4 at t = 0.0008\n    failed: dt=0.0002 exact: max_iter\n")
     run(case, part, restart=True, quiet=True)
     a, b = _rows(tmp_path / "full" / "timeseries.csv"), _rows(part / "timeseries.csv")
-    assert [r["step"] for r in b] == [str(i) for i in range(1, 7)]
-    for ra, rb in zip(a, b):
-        assert ra["cells"] == rb["cells"]
-        for key in ("mass", "centroid_y", "velocity_y", "kinetic_energy"):
-            assert float(rb[key]) == pytest.approx(float(ra[key]), rel=1e-10, abs=1e-14), (ra["step"], key)
+    _assert_same_steps(a, b, 6)
     assert (sorted((part / "checkpoint").glob("step*"))[-1] / "mesh_points.npy").exists()
     assert list(b[0])[-1] == "wall_s" and [r["wall_s"] == "" for r in b] == [True] * 3 + [False] * 3
     assert [r["step"] for r in _rows(part / "remesh.csv")] == [r["step"] for r in _rows(tmp_path / "full" / "remesh.csv")] == ["2", "4"]
@@ -162,11 +167,7 @@ def test_stop_at_a_remesh_step_restarts_as_uninterrupted(tmp_path, how, monkeypa
     assert [r["step"] for r in _rows(part / "remesh.csv")] == ["2", "4"]
     run(case, part, restart=True, quiet=True)
     a, b = _rows(tmp_path / "full" / "timeseries.csv"), _rows(part / "timeseries.csv")
-    assert [r["step"] for r in b] == [str(i) for i in range(1, 7)]
-    for ra, rb in zip(a, b):
-        assert ra["cells"] == rb["cells"]
-        for key in ("mass", "centroid_y", "velocity_y", "kinetic_energy"):
-            assert float(rb[key]) == pytest.approx(float(ra[key]), rel=1e-10, abs=1e-14), (ra["step"], key)
+    _assert_same_steps(a, b, 6)
     assert [r["step"] for r in _rows(part / "remesh.csv")] == ["2", "4"]
 
 
