@@ -70,7 +70,9 @@ that vanish for ∇·v = 0:
   advection (continuum: their difference is (γ/ε)∫W ∇·v + (γε/2)∫|∇φ|² ∇·v);
 * ``elastic_divergence_power`` = ½ ∫ G(φ) tr B ∇·v (from ∫ G (v·∇) tr B; in the
   structure it is G_S times the rate of change of the structure volume, i.e.
-  the drift of ∫φ seen in the energy).
+  the drift of ∫φ seen in the energy); with the stress G(φ)(B − I)
+  (``physics.elastic_stress = "B-I"``) ∫ G(φ)(½ tr B + 1) ∇·v, the work of the
+  isotropic part G(φ)I, which the paper's stress has and this one does not.
 
 ``divergence_power`` is their sum, and ``energy_balance_residual_discrete`` =
 ``energy_balance_residual`` − Δt · ``divergence_power``. Measured (unit square,
@@ -116,7 +118,7 @@ Keys returned by :meth:`Diagnostics.__call__` (energies and geometry at level
 ``body_force_power``                  ∫ ρ(φ) f · v  (f at t^{n+1/2})    (half step)
 ``trace_exchange_power``              −½ G' ∫ M(φ) ∇tr B · ∇m          (half step)
 ``capillary_mismatch_power``          γε ∫ (∇φ⊗∇φ):∇v − ∫ m v·∇φ       (half step)
-``elastic_divergence_power``          ½ ∫ G(φ) tr B ∇·v                (half step)
+``elastic_divergence_power``          ½ ∫ G(φ) tr B ∇·v (+ ∫ G ∇·v)    (half step)
 ``divergence_power``                  the sum of the two above
 ``phi_div_v``                         ∫ φ ∇·v, the source of the ∫φ drift (half step)
 ``dissipation``                       viscous + ch + relaxation_dissipation
@@ -268,7 +270,9 @@ class Diagnostics:
         out["capillary_mismatch_power"] = gamma * eps * ufl.inner(
             ufl.outer(ufl.grad(phi), ufl.grad(phi)), ufl.grad(v)
         ) - m * ufl.inner(v, ufl.grad(phi))
-        out["elastic_divergence_power"] = 0.5 * mat.G(phi) * ufl.tr(B) * ufl.div(v)
+        # with the stress G(B − I) the flow receives ∫ G ∇·v more than with G B
+        shift = 1.0 if problem.physics.elastic_stress == "B-I" else 0.0
+        out["elastic_divergence_power"] = mat.G(phi) * (0.5 * ufl.tr(B) + shift) * ufl.div(v)
         out["phi_div_v"] = phi * ufl.div(v)
         if self.trace_exchange:
             out["trace_exchange_power"] = (

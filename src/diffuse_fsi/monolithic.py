@@ -105,7 +105,7 @@ class MonolithicProblem:
         F += navier_stokes_residual(
             v, pr, z, q, rho_v_t=(mat.rho(phi) * v - mat.rho(phi_n) * v_n) / hdt, v_conv=v, phi=phi, m=m,
             B=B if elastic else ufl.Identity(d), materials=mat, gamma=problem.gamma, eps=problem.eps,
-            body_force=problem.body_force, dx=dx,
+            body_force=problem.body_force, elastic_stress=problem.physics.elastic_stress, dx=dx,
         )  # fmt: skip
         if problem.exact is not None:
             ex = problem.exact_fields()
@@ -115,7 +115,8 @@ class MonolithicProblem:
             if elastic:
                 f += mf.elastic_tensor_forcing(ex, A, materials=mat, delta_stab=problem.delta_stab, dx=dxq)
             bf = problem.body_force
-            f += mf.navier_stokes_forcing(ex, z, q, **consts, body_force=bf, elastic=elastic, dx=dxq)
+            f += mf.navier_stokes_forcing(ex, z, q, **consts, body_force=bf, elastic=elastic,
+                                          elastic_stress=problem.physics.elastic_stress, dx=dxq)  # fmt: skip
             F -= f
         self.bcs = self._boundary_conditions()
         options = dict(SNES_OPTIONS)

@@ -41,6 +41,9 @@ def _check_pos(obj: Any, *names: str) -> None:
 #: the values of ``Physics.conformation``: B itself, or its square root b (B = b·b)
 CONFORMATIONS: tuple[str, ...] = ("B", "sqrt")
 
+#: the values of ``Physics.elastic_stress``: G(φ)B (the paper) or G(φ)(B − I)
+ELASTIC_STRESSES: tuple[str, ...] = ("B", "B-I")
+
 
 @dataclass(frozen=True)
 class Physics:
@@ -76,6 +79,11 @@ class Physics:
     #: α(φ): "fraction" (α_F times the fluid fraction above: the paper with "linear") or
     #: "switch" (α_F s(φ), s = 0 for φ ≤ −½ and 1 for φ ≥ ½; see MaterialLaws)
     relaxation: str = "fraction"
+    #: the elastic stress of (m1): "B", the paper's G(φ)B, or "B-I", G(φ)(B − I). They differ
+    #: by the gradient ∇G(φ), which the pressure absorbs (p − G(φ) is the pressure then): the
+    #: same velocity in the continuum, and no spurious force at the interface where B = I
+    #: (docs/theory/departures.md, "The elastic stress G(φ)(B − I)")
+    elastic_stress: str = "B"
 
     def __post_init__(self) -> None:
         _check_finite(self)
@@ -88,6 +96,8 @@ class Physics:
             raise ParameterError("trace_term (½ G'(φ) tr B) is implemented for fraction = 'linear' only")
         if self.conformation not in CONFORMATIONS:
             raise ParameterError(f"conformation must be 'B' or 'sqrt', got {self.conformation!r}")
+        if self.elastic_stress not in ELASTIC_STRESSES:
+            raise ParameterError(f"elastic_stress must be 'B' or 'B-I', got {self.elastic_stress!r}")
         _check_pos(self, "rho_F", "rho_S", "eps")
         _check_nonneg(self, "mu_F", "mu_S", "G_F", "G_S", "alpha_F", "gamma", "mobility", "delta_stab")
         if self.mobility_kind not in ("constant", "degenerate"):

@@ -18,13 +18,14 @@ from mpi4py import MPI  # must precede dolfinx
 
 # isort: split
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
 import ufl
 from dolfinx import mesh as dmesh
 
-from diffuse_fsi.diagnostics import Diagnostics, _lattice_neighbour_pairs
+from diffuse_fsi.diagnostics import Diagnostics, _lattice_neighbour_pairs, max_speed
 from diffuse_fsi.parameters import Physics, SubIterationControl
 from diffuse_fsi.problem import FSIProblem, InitialData, VelocityDirichlet
 from diffuse_fsi.scheme import time_steps
@@ -210,6 +211,38 @@ def test_falling_ball_energy_balance(falling_ball):
         # with them: measured |residual| / ΔE ≤ 9.3e-4 (grows from 1.6e-5 at step 1;
         # per-step residual halves with Δt at fixed t, so it is not a time error)
         assert abs(o["energy_balance_residual_discrete"]) < 3e-3 * abs(dE)
+
+
+@pytest.mark.parametrize("stress", ["B", "B-I"])
+def test_resting_stiff_ball_and_the_isotropic_stress(stress):
+    """An elastic ball at rest (no gravity, B = I): G(φ)B puts the force ∇G(φ), of size
+    G_S/ε across the interface, on the flow, and what the P1 pressure cannot balance of it
+    moves the fluid (measured max |v| after 2 steps: 0.91); G(φ)(B − I) has no such force
+    (measured 7.2e-5: the capillary stress's own spurious current)."""
+    physics = replace(BALL, body_force=(0.0, 0.0), elastic_stress=stress)
+    problem = _make_problem(physics, _disc)
+    for _ in time_steps(problem, dt=1e-3, t_end=2e-3 * (1 + 1e-12), control=SubIterationControl()):
+        pass
+    speed = max_speed(problem)
+    if stress == "B":
+        assert speed > 0.3
+    else:
+        assert speed < 1e-3
+
+
+def test_falling_ball_energy_balance_with_the_stress_b_minus_i():
+    """With G(φ)(B − I) the flow does not receive the work of G(φ)I. The continuum balance
+    then closes to 8.2e-5 of ΔE (with G B: 3–8 %, the work G_S Δvol of the isotropic part
+    as ∫φ drifts); the discrete one, with ∫ G ∇·v in elastic_divergence_power, to 7e-6
+    (measured; without that term 3.8e-5)."""
+    problem = _make_problem(replace(BALL, elastic_stress="B-I"), _disc)
+    diag = Diagnostics(problem)
+    diag(1e-3)
+    for info in time_steps(problem, dt=1e-3, t_end=3e-3 * (1 + 1e-12), control=SubIterationControl()):
+        o = diag(info.dt)
+        dE = o["energy_change"]
+        assert abs(o["energy_balance_residual"]) < 2e-4 * abs(dE)
+        assert abs(o["energy_balance_residual_discrete"]) < 1.5e-5 * abs(dE)
 
 
 # --- unforced relaxation: energy decay ---------------------------------------------

@@ -134,6 +134,22 @@ def test_damped_B_extrapolation_keeps_second_order(serial_results, name):
 
 
 @pytest.mark.parametrize("name", sorted(MMS_CASES))
+def test_stress_b_minus_i_keeps_second_order(serial_results, name):
+    """``physics.elastic_stress = "B-I"``: G(φ)(B − I) in (m1), the forcing built with the
+    same form (the manufactured pressure is then p − G(φ) of the paper's form, up to its
+    mean). Measured rates on levels 1–2: 1.99–2.02, as with G(φ)B; level-2 errors equal to
+    the paper's form's to 5e-7 relative (the smooth ∇G(φ) of Example 1 is resolved)."""
+    case = load_case(name, ['physics.elastic_stress="B-I"'])
+    assert case.physics.elastic_stress == "B-I"
+    results = [run_level(case, lv, MPI.COMM_SELF) for lv in LEVELS]
+    for key in KEYS:
+        rates = observed_rates(results, key)
+        assert 1.8 <= rates[-1] <= 2.3, f"{name} {key}: rates {rates}"
+        plain = getattr(serial_results[name][2], key)
+        assert getattr(results[2], key) == pytest.approx(plain, rel=1e-5), key
+
+
+@pytest.mark.parametrize("name", sorted(MMS_CASES))
 def test_frozen_operators_reach_the_same_fixed_point(serial_results, name):
     """``subiterations.operators = "frozen"``: operators factorised once per step, the
     later sweeps defect corrections with the current residual. The converged steps

@@ -15,6 +15,14 @@ v_κ is lagged), (ρv)_t given by the caller (in the half step
 boundary terms vanish where z = 0. The continuity equation is tested with −q so
 that the saddle-point matrix is symmetric in its pressure blocks.
 
+With ``elastic_stress = "B-I"`` the stress is G(φ)(B − I) instead of the paper's
+G(φ)B. The two differ by ∇·(G(φ)I) = ∇G(φ), a gradient, which the pressure absorbs
+(p − G(φ) is the pressure of that form): in the continuum the velocity is the same.
+Discretely ∇G(φ) — of size G_S/ε across the interface — is not in the gradient space
+of the P1 pressure, and what the pressure cannot balance drives spurious currents
+at the interface even where B = I (docs/theory/departures.md, "The elastic stress
+G(φ)(B − I)").
+
 The strong momentum residual, :func:`momentum_strong_residual`, is what the
 streamline stabilisation tests (:func:`diffuse_fsi.forms.stabilisation.momentum_supg`;
 grad–div: :func:`diffuse_fsi.forms.stabilisation.grad_div`).
@@ -34,6 +42,16 @@ def symgrad(v: Any) -> Any:
     return ufl.sym(ufl.grad(v))
 
 
+def elastic_stress_tensor(B: Any, elastic_stress: str) -> Any:
+    """The tensor that G(φ) multiplies in the elastic stress of (m1): B (``"B"``, the
+    paper) or B − I (``"B-I"``)."""
+    if elastic_stress == "B-I":
+        return B - ufl.Identity(ufl.shape(B)[0])
+    if elastic_stress != "B":
+        raise ValueError(f"elastic_stress must be 'B' or 'B-I', got {elastic_stress!r}")
+    return B
+
+
 def navier_stokes_residual(
     v: Any,
     p: Any,
@@ -49,6 +67,7 @@ def navier_stokes_residual(
     gamma: Any,
     eps: Any,
     body_force: Any,
+    elastic_stress: str = "B",
     dx: ufl.Measure = ufl.dx,
 ) -> ufl.Form:
     """The Galerkin residual of (m1)–(m2), linear in (v, p).
@@ -62,6 +81,8 @@ def navier_stokes_residual(
         materials: the material laws.
         gamma, eps: γ and ε of the capillary stress.
         body_force: f (acceleration; the force density is ρ(φ) f).
+        elastic_stress: "B", the paper's stress G(φ)B, or "B-I", G(φ)(B − I)
+            (:func:`elastic_stress_tensor`).
         dx: the cell measure.
     """
     rho = materials.rho(phi)
@@ -74,8 +95,8 @@ def navier_stokes_residual(
     F += 2.0 * materials.mu(phi) * ufl.inner(symgrad(v), symgrad(z)) * dx
     F -= p * ufl.div(z) * dx
     F -= q * ufl.div(v) * dx
-    # −∇·(G B): elastic stress
-    F += materials.G(phi) * ufl.inner(B, ufl.grad(z)) * dx
+    # −∇·(G B): elastic stress (or −∇·(G (B − I)))
+    F += materials.G(phi) * ufl.inner(elastic_stress_tensor(B, elastic_stress), ufl.grad(z)) * dx
     # + γ ε ∇·(∇φ ⊗ ∇φ) on the left: capillary stress
     F -= gamma * eps * ufl.inner(ufl.outer(ufl.grad(phi), ufl.grad(phi)), ufl.grad(z)) * dx
     # − ρ(φ) f: body force
@@ -96,6 +117,7 @@ def momentum_strong_residual(
     gamma: Any,
     eps: Any,
     body_force: Any,
+    elastic_stress: str = "B",
 ) -> Any:
     """The strong form of (m1) matching the weak form term by term::
 
@@ -110,7 +132,7 @@ def momentum_strong_residual(
     R -= ufl.div(2.0 * materials.mu(phi) * symgrad(v))
     if ufl.domain.extract_domains(p):  # (a constant, e.g. a simplified zero, has no gradient)
         R += ufl.grad(p)
-    R -= ufl.div(materials.G(phi) * B)
+    R -= ufl.div(materials.G(phi) * elastic_stress_tensor(B, elastic_stress))
     R += gamma * eps * ufl.div(ufl.outer(ufl.grad(phi), ufl.grad(phi)))
     R -= rho * body_force
     return R

@@ -185,6 +185,7 @@ def momentum_supg(
     gamma: Any,
     eps: Any,
     body_force: Any,
+    elastic_stress: str = "B",
     source: Any | None = None,
     dx: ufl.Measure = ufl.dx,
 ) -> ufl.Form:
@@ -203,7 +204,7 @@ def momentum_supg(
     """
     R = momentum_strong_residual(
         v, p, rho_v_t=rho_v_t, v_conv=v_conv, phi=phi, m=m, B=B, materials=materials,
-        gamma=gamma, eps=eps, body_force=body_force,
+        gamma=gamma, eps=eps, body_force=body_force, elastic_stress=elastic_stress,
     )  # fmt: skip
     if source is not None:
         R -= source

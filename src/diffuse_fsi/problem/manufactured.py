@@ -123,13 +123,13 @@ def elastic_tensor_forcing(
 
 def navier_stokes_forcing(
     ex: dict[str, Any], z: Any, q: Any, *, materials: MaterialLaws, gamma: Any, eps: Any, body_force: Any,
-    elastic: bool, dx: ufl.Measure,
+    elastic: bool, dx: ufl.Measure, elastic_stress: str = "B",
 ) -> ufl.Form:  # fmt: skip
     """⟨f_v, z⟩ (+ the continuity defect, zero): the residual of (m1)–(m2) on the exact fields."""
     return navier_stokes_residual(
         ex["v"], ex["p"], z, q,
         rho_v_t=ex["rho_v_t"], v_conv=ex["v"], phi=ex["phi"], m=ex["m"], B=_stress_tensor(ex, elastic),
-        materials=materials, gamma=gamma, eps=eps, body_force=body_force, dx=dx,
+        materials=materials, gamma=gamma, eps=eps, body_force=body_force, elastic_stress=elastic_stress, dx=dx,
     )  # fmt: skip
 
 
@@ -158,10 +158,12 @@ def elastic_source(
 
 
 def momentum_source(
-    ex: dict[str, Any], *, materials: MaterialLaws, gamma: Any, eps: Any, body_force: Any, elastic: bool
+    ex: dict[str, Any], *, materials: MaterialLaws, gamma: Any, eps: Any, body_force: Any, elastic: bool,
+    elastic_stress: str = "B",
 ) -> Any:
     """f_v: the strong form of (m1) on the exact fields."""
     return momentum_strong_residual(
         ex["v"], ex["p"], rho_v_t=ex["rho_v_t"], v_conv=ex["v"], phi=ex["phi"], m=ex["m"],
         B=_stress_tensor(ex, elastic), materials=materials, gamma=gamma, eps=eps, body_force=body_force,
+        elastic_stress=elastic_stress,
     )  # fmt: skip

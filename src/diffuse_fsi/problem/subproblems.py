@@ -323,8 +323,7 @@ class NavierStokes:
         momentum = dict(
             rho_v_t=rho_v_t, v_conv=v_k, phi=phi_new, m=s.level("m", "new"),
             B=s.conformation("new") if elastic else ufl.Identity(s.dim), materials=mat, gamma=s.gamma,
-            eps=s.eps,
-            body_force=s.body_force,
+            eps=s.eps, body_force=s.body_force, elastic_stress=s.physics.elastic_stress,
         )  # fmt: skip
         F = navier_stokes_residual(v, pr, z, q, **momentum, dx=setup.dx_galerkin)
         dx_stab = setup.dx_stabilisation(self.name)
@@ -333,7 +332,8 @@ class NavierStokes:
             source = None
             if ex is not None:
                 source = mf.momentum_source(
-                    ex, materials=mat, gamma=s.gamma, eps=s.eps, body_force=s.body_force, elastic=elastic
+                    ex, materials=mat, gamma=s.gamma, eps=s.eps, body_force=s.body_force, elastic=elastic,
+                    elastic_stress=s.physics.elastic_stress,
                 )
             F += st.momentum_supg(v, pr, z, tau=tau, **momentum, source=source, dx=dx_stab)
         if stab.grad_div > 0:
@@ -343,7 +343,7 @@ class NavierStokes:
         if ex is not None:
             L_step = mf.navier_stokes_forcing(
                 ex, z, q, materials=mat, gamma=s.gamma, eps=s.eps, body_force=s.body_force, elastic=elastic,
-                dx=setup.dx(setup.forcing_degree),
+                elastic_stress=s.physics.elastic_stress, dx=setup.dx(setup.forcing_degree),
             )  # fmt: skip
         self.solver = LinearSolver(
             self.name, ufl.lhs(F), ufl.rhs(F), s.ns["new"], bcs,
