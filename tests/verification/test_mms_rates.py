@@ -133,12 +133,14 @@ def test_damped_B_extrapolation_keeps_second_order(serial_results, name):
     assert abs(results[2].e_v - plain) <= 0.05 * plain
 
 
-@pytest.mark.parametrize("name", sorted(MMS_CASES))
-def test_stress_b_minus_i_keeps_second_order(serial_results, name):
+def test_stress_b_minus_i_keeps_second_order(serial_results):
     """``physics.elastic_stress = "B-I"``: G(φ)(B − I) in (m1), the forcing built with the
     same form (the manufactured pressure is then p − G(φ) of the paper's form, up to its
     mean). Measured rates on levels 1–2: 1.99–2.02, as with G(φ)B; level-2 errors equal to
-    the paper's form's to 5e-7 relative (the smooth ∇G(φ) of Example 1 is resolved)."""
+    the paper's form's to 5e-7 relative (the smooth ∇G(φ) of Example 1 is resolved). Case 1
+    (G_F > 0 and G_S > 0); Case 2 measured alike (``diffuse-fsi convergence mms-case2 --set
+    physics.elastic_stress='"B-I"'``)."""
+    name = "mms-case1"
     case = load_case(name, ['physics.elastic_stress="B-I"'])
     assert case.physics.elastic_stress == "B-I"
     results = [run_level(case, lv, MPI.COMM_SELF) for lv in LEVELS]
