@@ -279,7 +279,7 @@ def _cmd_convergence(args: argparse.Namespace) -> int:
     if not case.manufactured.solution:
         raise CLIError(f"{args.case}: not a manufactured case (it sets no manufactured.solution); try mms-case1")
     out = Path(args.out) if args.out else Path("results") / case.case.name
-    if (out / "eps_convergence.json").exists() and not args.overwrite:
+    if (out / "convergence.json").exists() and not args.overwrite:
         raise CLIError(f"{out} already holds a convergence study: replace it with --overwrite (or choose --out)")
 
     from diffuse_fsi.drivers.convergence import format_table, study, write_outputs

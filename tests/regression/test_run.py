@@ -109,12 +109,15 @@ def test_cli_smoke_and_errors(tmp_path):
     assert [(s["from_step"], s["to_step"], s["ranks"]) for s in cost["segments"]] == [(0, 2, 1)]
     assert cost["phases_s"]["solve"] > 0.0 and cost["phases_s"]["setup"] > 0.0
     # bad input: one line, exit 2, nothing computed
+    (tmp_path / "held").mkdir()
+    (tmp_path / "held" / "convergence.json").write_text("{}")  # a finished Example 1 study
     for args, needle in (
         (["run", "no-such-case"], "unknown case"),
         (["run", "falling-ball-case1", "--set", "physics.mu_S=-1"], "mu_S"),
         (["run", "falling-ball-case1", "--set", "domain.cells=[8, 8]", "--set", "mesh.band_h=0", "--set", "mesh.remesh_every=0"], "cannot resolve"),
         (["convergence", "mms-case9"], "unknown case"),
         (["convergence", "mms-case1", "--levels", "2,1"], "--levels"),
+        (["convergence", "mms-case1", "--out", str(tmp_path / "held")], "already holds a convergence study"),
     ):
         proc = subprocess.run(exe + args + ["--out", str(tmp_path / "x")] if args[0] == "run" else exe + args,
                               capture_output=True, text=True, timeout=120)  # fmt: skip

@@ -221,8 +221,8 @@ def test_resting_stiff_ball_and_the_isotropic_stress(stress):
     (measured 7.2e-5: the capillary stress's own spurious current)."""
     physics = replace(BALL, body_force=(0.0, 0.0), elastic_stress=stress)
     problem = _make_problem(physics, _disc)
-    for _ in time_steps(problem, dt=1e-3, t_end=2e-3 * (1 + 1e-12), control=SubIterationControl()):
-        pass
+    steps = list(time_steps(problem, dt=1e-3, t_end=2e-3 * (1 + 1e-12), control=SubIterationControl()))
+    assert [info.status for info in steps] == ["converged", "converged"]
     speed = max_speed(problem)
     if stress == "B":
         assert speed > 0.3
