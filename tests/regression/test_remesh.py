@@ -97,7 +97,15 @@ def test_band_follows_the_interface(tmp_path):
     assert int(rows[-1]["cells"]) == int(log[0]["cells"])
 
 
-def test_restart_across_a_remesh_equals_uninterrupted(tmp_path):
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory) -> Path:
+    """The remeshing run to step 6 (remeshes at steps 2 and 4) that the restarts are compared with."""
+    full = tmp_path_factory.mktemp("uninterrupted")
+    run(_case(["time.end=0.0012"]), full, quiet=True)
+    return full
+
+
+def test_restart_across_a_remesh_equals_uninterrupted(tmp_path, uninterrupted):
     """Stop at step 3 (after the remesh of step 2), restart, run to step 6 (another
     remesh at 4): the time series equals the uninterrupted run's to 1e-10
     (measured 4e-14).
@@ -108,7 +116,6 @@ def test_restart_across_a_remesh_equals_uninterrupted(tmp_path):
     version without the wall_s column gains it (blank in its old rows).
     timings.json sums the two segments."""
     case = _case(["time.end=0.0012"])
-    run(case, tmp_path / "full", quiet=True)
     part = tmp_path / "part"
     run(case, part, end_time=0.0006, quiet=True)
     first = json.loads((part / "timings.json").read_text())
@@ -125,11 +132,11 @@ def test_restart_across_a_remesh_equals_uninterrupted(tmp_path):
     (part / "cuts.log").write_text("step 1: dt cut 1 time(s) to 1e-4 at t = 0\n    failed: dt=0.0002 exact: max_iter\n"
                                    "step 5: dt cut 1 time(s) to 1e-4 at t = 0.0008\n    failed: dt=0.0002 exact: max_iter\n")
     run(case, part, restart=True, quiet=True)
-    a, b = _rows(tmp_path / "full" / "timeseries.csv"), _rows(part / "timeseries.csv")
+    a, b = _rows(uninterrupted / "timeseries.csv"), _rows(part / "timeseries.csv")
     _assert_same_steps(a, b, 6)
     assert (sorted((part / "checkpoint").glob("step*"))[-1] / "mesh_points.npy").exists()
     assert list(b[0])[-1] == "wall_s" and [r["wall_s"] == "" for r in b] == [True] * 3 + [False] * 3
-    assert [r["step"] for r in _rows(part / "remesh.csv")] == [r["step"] for r in _rows(tmp_path / "full" / "remesh.csv")] == ["2", "4"]
+    assert [r["step"] for r in _rows(part / "remesh.csv")] == [r["step"] for r in _rows(uninterrupted / "remesh.csv")] == ["2", "4"]
     assert (part / "cuts.log").read_text() == "step 1: dt cut 1 time(s) to 1e-4 at t = 0\n    failed: dt=0.0002 exact: max_iter\n"
     timings = json.loads((part / "timings.json").read_text())
     assert [(s["from_step"], s["to_step"]) for s in timings["segments"]] == [(0, 3), (3, 6)]
@@ -141,12 +148,11 @@ def test_restart_across_a_remesh_equals_uninterrupted(tmp_path):
 
 
 @pytest.mark.parametrize("how", ["end_time", "stop_file"])
-def test_stop_at_a_remesh_step_restarts_as_uninterrupted(tmp_path, how, monkeypatch):
+def test_stop_at_a_remesh_step_restarts_as_uninterrupted(tmp_path, how, monkeypatch, uninterrupted):
     """A run that ends at a remesh step (step 4 of remesh_every = 2) by ``--end-time``
     or by a STOP file remeshes before its last checkpoint; the restart then takes the
     uninterrupted run's steps (same cells, time series to 1e-10)."""
     case = _case(["time.end=0.0012"])
-    run(case, tmp_path / "full", quiet=True)
     part = tmp_path / "part"
     if how == "end_time":
         run(case, part, end_time=0.0008, quiet=True)
@@ -166,7 +172,7 @@ def test_stop_at_a_remesh_step_restarts_as_uninterrupted(tmp_path, how, monkeypa
         assert summary.stopped and summary.steps == 4
     assert [r["step"] for r in _rows(part / "remesh.csv")] == ["2", "4"]
     run(case, part, restart=True, quiet=True)
-    a, b = _rows(tmp_path / "full" / "timeseries.csv"), _rows(part / "timeseries.csv")
+    a, b = _rows(uninterrupted / "timeseries.csv"), _rows(part / "timeseries.csv")
     _assert_same_steps(a, b, 6)
     assert [r["step"] for r in _rows(part / "remesh.csv")] == ["2", "4"]
 
