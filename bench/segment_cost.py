@@ -2,8 +2,8 @@
 
     .venv/bin/diffuse-fsi run falling-ball-case1 --preset medium --end-time 0.04 --out R
     .venv/bin/python bench/segment_cost.py R --end-time 0.045 --out S/base
-    .venv/bin/python bench/segment_cost.py R --end-time 0.045 --out S/keep \\
-        --set 'subiterations.keep_factors=["cahn_hilliard", "elastic_tensor"]'
+    .venv/bin/python bench/segment_cost.py R --end-time 0.045 --out S/q4 \\
+        --set discretisation.quadrature_degree=4
     .venv/bin/python bench/segment_cost.py R --end-time 0.045 --out S/np2 --ranks 2
 
 Copies the run's case, logs and newest checkpoint set into OUT (which must not

@@ -7,7 +7,6 @@ last good checkpoint."""
 
 from __future__ import annotations
 
-import csv
 import os
 import random
 import signal
@@ -19,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import read_rows
 from mpi4py import MPI
 
 from diffuse_fsi.cases import builtin_case_files
@@ -63,11 +63,6 @@ def _case(extra=()):
     return load_case(builtin_case_files()["falling-ball-case1"], SETS + list(extra))
 
 
-def _rows(path: Path) -> list[dict[str, str]]:
-    with open(path, newline="") as fh:
-        return list(csv.DictReader(fh))
-
-
 def _newest_arrays(out: Path) -> dict[str, np.ndarray]:
     newest = CheckpointStore(out / "checkpoint", MPI.COMM_SELF).sets()[0]
     with np.load(newest / "rank0000_of_0001.npz") as data:
@@ -75,7 +70,7 @@ def _newest_arrays(out: Path) -> dict[str, np.ndarray]:
 
 
 def _assert_same_run(out: Path, ref: Path) -> None:
-    a, b = _rows(ref / "timeseries.csv"), _rows(out / "timeseries.csv")
+    a, b = read_rows(ref / "timeseries.csv"), read_rows(out / "timeseries.csv")
     assert [r["step"] for r in b] == [r["step"] for r in a]
     for ra, rb in zip(a, b, strict=True):
         for key in KEYS:
@@ -177,10 +172,10 @@ def test_a_run_directory_is_not_overwritten_and_is_locked(tmp_path, capsys):
     assert main(args) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "--overwrite" in err
-    assert len(_rows(out / "timeseries.csv")) == 2
+    assert len(read_rows(out / "timeseries.csv")) == 2
     # --overwrite replaces the run's outputs and nothing else
     run(_case(["time.end=0.0002"]), out, overwrite=True, quiet=True)
-    assert len(_rows(out / "timeseries.csv")) == 1 and (out / "notes.txt").read_text() == "mine"
+    assert len(read_rows(out / "timeseries.csv")) == 1 and (out / "notes.txt").read_text() == "mine"
     # a second process on the directory is refused while the first holds it ...
     with RunLock(out):
         with pytest.raises(RunDirectoryError, match=f"is in use by process {os.getpid()}"):

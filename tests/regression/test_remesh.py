@@ -13,6 +13,7 @@ import dolfinx.fem as fem
 import numpy as np
 import pytest
 import ufl
+from conftest import read_rows, run_case_rows
 from mpi4py import MPI
 
 from diffuse_fsi import remesh
@@ -29,11 +30,6 @@ REMESH = [
 
 def _case(extra=()):
     return load_case(builtin_case_files()["falling-ball-case1"], REMESH + list(extra))
-
-
-def _rows(path: Path) -> list[dict[str, str]]:
-    with open(path, newline="") as fh:
-        return list(csv.DictReader(fh))
 
 
 def _l2(problem, expr) -> float:
@@ -90,9 +86,9 @@ def test_band_follows_the_interface(tmp_path):
     diameter <= band_h; the run keeps ∫φ to round-off across remeshes."""
     case = _case(["time.end=0.0008"])
     run(case, tmp_path, quiet=True)
-    log = _rows(tmp_path / "remesh.csv")
+    log = read_rows(tmp_path / "remesh.csv")
     assert [int(r["step"]) for r in log] == [2]
-    rows = _rows(tmp_path / "timeseries.csv")
+    rows = read_rows(tmp_path / "timeseries.csv")
     assert max(abs(float(r["mass_drift_rel"])) for r in rows) < 1e-12
     assert int(rows[-1]["cells"]) == int(log[0]["cells"])
 
@@ -119,24 +115,24 @@ def test_restart_across_a_remesh_equals_uninterrupted(tmp_path, uninterrupted):
     part = tmp_path / "part"
     run(case, part, end_time=0.0006, quiet=True)
     first = json.loads((part / "timings.json").read_text())
-    rows = _rows(part / "timeseries.csv")
+    rows = read_rows(part / "timeseries.csv")
     assert all(float(r["wall_s"]) > 0.0 for r in rows)
     fields = [k for k in rows[0] if k != "wall_s"]
     with open(part / "timeseries.csv", "w", newline="") as fh:  # an older version's file ...
         w = csv.DictWriter(fh, fieldnames=fields, extrasaction="ignore")
         w.writeheader()
         w.writerows(rows + [{**rows[-1], "step": "4"}, {**rows[-1], "step": "5"}])  # ... killed after step 5
-    remeshes = _rows(part / "remesh.csv")
+    remeshes = read_rows(part / "remesh.csv")
     with open(part / "remesh.csv", "a", newline="") as fh:
         csv.DictWriter(fh, fieldnames=list(remeshes[0])).writerow({**remeshes[0], "step": "4"})
     (part / "cuts.log").write_text("step 1: dt cut 1 time(s) to 1e-4 at t = 0\n    failed: dt=0.0002 exact: max_iter\n"
                                    "step 5: dt cut 1 time(s) to 1e-4 at t = 0.0008\n    failed: dt=0.0002 exact: max_iter\n")
     run(case, part, restart=True, quiet=True)
-    a, b = _rows(uninterrupted / "timeseries.csv"), _rows(part / "timeseries.csv")
+    a, b = read_rows(uninterrupted / "timeseries.csv"), read_rows(part / "timeseries.csv")
     _assert_same_steps(a, b, 6)
     assert (sorted((part / "checkpoint").glob("step*"))[-1] / "mesh_points.npy").exists()
     assert list(b[0])[-1] == "wall_s" and [r["wall_s"] == "" for r in b] == [True] * 3 + [False] * 3
-    assert [r["step"] for r in _rows(part / "remesh.csv")] == [r["step"] for r in _rows(uninterrupted / "remesh.csv")] == ["2", "4"]
+    assert [r["step"] for r in read_rows(part / "remesh.csv")] == [r["step"] for r in read_rows(uninterrupted / "remesh.csv")] == ["2", "4"]
     assert (part / "cuts.log").read_text() == "step 1: dt cut 1 time(s) to 1e-4 at t = 0\n    failed: dt=0.0002 exact: max_iter\n"
     timings = json.loads((part / "timings.json").read_text())
     assert [(s["from_step"], s["to_step"]) for s in timings["segments"]] == [(0, 3), (3, 6)]
@@ -162,7 +158,7 @@ def test_stop_at_a_remesh_step_restarts_as_uninterrupted(tmp_path, how, monkeypa
         real = rundir.Stopper.__call__
 
         def stop_at_step_4(self):  # the STOP file appears during step 4
-            if (part / "timeseries.csv").exists() and len(_rows(part / "timeseries.csv")) >= 4:
+            if (part / "timeseries.csv").exists() and len(read_rows(part / "timeseries.csv")) >= 4:
                 (part / "STOP").touch()
             return real(self)
 
@@ -170,11 +166,11 @@ def test_stop_at_a_remesh_step_restarts_as_uninterrupted(tmp_path, how, monkeypa
         summary = run(case, part, quiet=True)
         monkeypatch.undo()
         assert summary.stopped and summary.steps == 4
-    assert [r["step"] for r in _rows(part / "remesh.csv")] == ["2", "4"]
+    assert [r["step"] for r in read_rows(part / "remesh.csv")] == ["2", "4"]
     run(case, part, restart=True, quiet=True)
-    a, b = _rows(uninterrupted / "timeseries.csv"), _rows(part / "timeseries.csv")
+    a, b = read_rows(uninterrupted / "timeseries.csv"), read_rows(part / "timeseries.csv")
     _assert_same_steps(a, b, 6)
-    assert [r["step"] for r in _rows(part / "remesh.csv")] == ["2", "4"]
+    assert [r["step"] for r in read_rows(part / "remesh.csv")] == ["2", "4"]
 
 
 @pytest.mark.parametrize(
@@ -186,28 +182,14 @@ def test_remesh_config_rejections(sets, match):
         _case(sets)
 
 
-MPI_RUN = """
-import csv, json
-from mpi4py import MPI
-from diffuse_fsi.cases import builtin_case_files
-from diffuse_fsi.config import load_case
-from diffuse_fsi.drivers.run import run
-case = load_case(builtin_case_files()["falling-ball-case1"], SETS)
-run(case, OUT, end_time=0.0006, quiet=True)
-run(case, OUT, restart=True, quiet=True)
-if MPI.COMM_WORLD.rank == 0:
-    print(json.dumps(list(csv.DictReader(open(OUT + "/timeseries.csv")))))
-"""
-
-
 @pytest.mark.mpi
 def test_remeshing_under_mpi_matches_serial(tmp_path, mpi_runner):
     """Remeshing (and a restart across a remesh) on 2 ranks: the same meshes (cell
     counts) and the serial time series to 1e-9 (measured 2e-13)."""
     sets = REMESH + ["time.end=0.0012"]
-    run(load_case(builtin_case_files()["falling-ball-case1"], sets), tmp_path / "serial", quiet=True)
-    serial = _rows(tmp_path / "serial" / "timeseries.csv")
-    parallel = mpi_runner(f"SETS = {sets!r}\nOUT = {str(tmp_path / 'mpi')!r}\n" + MPI_RUN)
+    serial = run_case_rows("falling-ball-case1", sets, tmp_path / "serial")
+    parallel = mpi_runner(run_case_rows, name="falling-ball-case1", sets=sets, out=str(tmp_path / "mpi"),
+                          runs=[{"end_time": 0.0006}, {"restart": True}])  # fmt: skip
     assert len(parallel) == len(serial) == 6
     worst = 0.0
     for rp, rs in zip(parallel, serial):
@@ -219,19 +201,6 @@ def test_remeshing_under_mpi_matches_serial(tmp_path, mpi_runner):
     print("worst relative difference", worst)
 
 
-MPI_RESTART = """
-import csv, json
-from mpi4py import MPI
-from diffuse_fsi.cases import builtin_case_files
-from diffuse_fsi.config import load_case
-from diffuse_fsi.drivers.run import run
-case = load_case(builtin_case_files()["falling-ball-case1"], SETS)
-run(case, OUT, restart=RESTART, end_time=END, quiet=True)
-if MPI.COMM_WORLD.rank == 0:
-    print(json.dumps(list(csv.DictReader(open(OUT + "/timeseries.csv")))))
-"""
-
-
 @pytest.mark.mpi
 def test_restart_on_another_rank_count_continues_the_run(tmp_path, mpi_runner):
     """Portable checkpoints: a remeshing run checkpointed on 1 rank continues on 2 ranks,
@@ -240,17 +209,18 @@ def test_restart_on_another_rank_count_continues_the_run(tmp_path, mpi_runner):
     sets = REMESH + ["time.end=0.0012"]
     case = load_case(builtin_case_files()["falling-ball-case1"], sets)
     run(case, tmp_path / "serial", quiet=True)
-    serial = _rows(tmp_path / "serial" / "timeseries.csv")
-    head = f"SETS = {sets!r}\n"
+    serial = read_rows(tmp_path / "serial" / "timeseries.csv")
     # 1 rank -> 2 ranks
     run(case, tmp_path / "a", end_time=0.0006, quiet=True)
-    a = mpi_runner(head + f"OUT = {str(tmp_path / 'a')!r}\nRESTART = True\nEND = None\n" + MPI_RESTART)
+    a = mpi_runner(run_case_rows, name="falling-ball-case1", sets=sets, out=str(tmp_path / "a"),
+                   runs=[{"restart": True}])  # fmt: skip
     # 2 ranks -> 1 rank
-    mpi_runner(head + f"OUT = {str(tmp_path / 'b')!r}\nRESTART = False\nEND = 0.0006\n" + MPI_RESTART)
+    mpi_runner(run_case_rows, name="falling-ball-case1", sets=sets, out=str(tmp_path / "b"),
+               runs=[{"end_time": 0.0006}])  # fmt: skip
     assert not list((tmp_path / "b" / "checkpoint").glob("step*/rank*_of_0001.npz"))
     assert list((tmp_path / "b" / "checkpoint").glob("step*/rank*_of_0002.npz"))
     run(case, tmp_path / "b", restart=True, quiet=True)
-    b = _rows(tmp_path / "b" / "timeseries.csv")
+    b = read_rows(tmp_path / "b" / "timeseries.csv")
     for rows in (a, b):
         assert [r["step"] for r in rows] == [r["step"] for r in serial]
         for rr, rs in zip(rows, serial):
@@ -334,12 +304,12 @@ def test_remesh_distance_skips_needless_rebuilds(tmp_path):
     rest = load_case(builtin_case_files()["falling-ball-case1"], REMESH + common + ["mesh.remesh_distance=0.01", "physics.body_force=[0.0, 0.0]"])
     run(rest, tmp_path / "rest", quiet=True)
     log = tmp_path / "rest" / "remesh.csv"
-    assert not log.exists() or len(_rows(log)) == 0
-    assert len(_rows(tmp_path / "rest" / "timeseries.csv")) == 10  # the 10 steps ran
+    assert not log.exists() or len(read_rows(log)) == 0
+    assert len(read_rows(tmp_path / "rest" / "timeseries.csv")) == 10  # the 10 steps ran
     fall = load_case(builtin_case_files()["falling-ball-case1"], REMESH + common + ["mesh.remesh_distance=0.03", "physics.body_force=[0.0, -1e5]"])
     run(fall, tmp_path / "fall", quiet=True)
-    rows = _rows(tmp_path / "fall" / "remesh.csv")
-    y = [float(r["sharp_centroid_y"]) for r in _rows(tmp_path / "fall" / "timeseries.csv")]
+    rows = read_rows(tmp_path / "fall" / "remesh.csv")
+    y = [float(r["sharp_centroid_y"]) for r in read_rows(tmp_path / "fall" / "timeseries.csv")]
     steps = [int(r["step"]) for r in rows]
     assert 1 <= len(steps) <= 3, steps  # measured: steps 6 and 9 of 10
     # each rebuild once the body has moved the distance (to the node spacing, 0.015)

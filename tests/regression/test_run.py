@@ -3,7 +3,6 @@ mass conservation with the mass correction, the resolution check."""
 
 from __future__ import annotations
 
-import csv
 import json
 import subprocess
 import sys
@@ -11,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import read_rows, run_case_rows
 
 from diffuse_fsi.cases import builtin_case_files
 from diffuse_fsi.config import load_case
@@ -24,11 +24,6 @@ COARSE = [
 ]  # fmt: skip
 
 
-def _rows(path: Path) -> list[dict[str, str]]:
-    with open(path, newline="") as fh:
-        return list(csv.DictReader(fh))
-
-
 def test_restart_equals_uninterrupted(tmp_path):
     """To round-off: the restarted run re-factorises its frozen operators at its first
     step, as the uninterrupted run does at every step."""
@@ -38,7 +33,7 @@ def test_restart_equals_uninterrupted(tmp_path):
     part = tmp_path / "part"
     run(case, part, end_time=0.0004, quiet=True)
     run(case, part, restart=True, quiet=True)
-    a, b = _rows(tmp_path / "full" / "timeseries.csv"), _rows(part / "timeseries.csv")
+    a, b = read_rows(tmp_path / "full" / "timeseries.csv"), read_rows(part / "timeseries.csv")
     assert [r["step"] for r in b] == ["1", "2", "3", "4"]
     for ra, rb in zip(a, b):
         for key in ("mass", "centroid_y", "velocity_y", "kinetic_energy", "gap_bottom"):
@@ -76,7 +71,7 @@ def test_restart_with_changed_settings_keeps_the_earlier_case(tmp_path):
     before = load_case(tmp_path / "case.until_step0000002.toml")
     after = load_case(tmp_path / "case.toml")
     assert (before.time.dt, after.time.dt) == (2e-4, 1e-4)
-    dts = [float(r["dt"]) for r in _rows(tmp_path / "timeseries.csv")]
+    dts = [float(r["dt"]) for r in read_rows(tmp_path / "timeseries.csv")]
     assert dts == pytest.approx([2e-4] * 2 + [1e-4] * 4)
     # an earlier case.toml this version cannot read (another version's keys) is kept, not compared
     (tmp_path / "case.toml").write_text((tmp_path / "case.toml").read_text() + "\n[retired]\nkey = 1\n")
@@ -95,7 +90,7 @@ def test_cli_smoke_and_errors(tmp_path):
                                  *sets, "--set", "output.figures=true"],
                           capture_output=True, text=True, timeout=600)  # fmt: skip
     assert proc.returncode == 0, proc.stderr[-2000:]
-    assert len(_rows(out / "timeseries.csv")) == 2
+    assert len(read_rows(out / "timeseries.csv")) == 2
     assert (out / "figures" / "phi_snapshots.png").exists()
     assert (out / "fields" / "velocity.bp").exists()
     # the run's cost from its files (bench/run_cost.py): every step timed, within the run's wall time
@@ -125,27 +120,12 @@ def test_cli_smoke_and_errors(tmp_path):
         assert needle in proc.stderr and proc.stderr.count("\n") == 1, proc.stderr
 
 
-MPI_RUN = """
-import csv, json, sys
-from mpi4py import MPI
-from diffuse_fsi.cases import builtin_case_files
-from diffuse_fsi.config import load_case
-from diffuse_fsi.drivers.run import run
-case = load_case(builtin_case_files()["falling-ball-case1"], COARSE + ["time.end=0.0008"])
-run(case, OUT, quiet=True)
-if MPI.COMM_WORLD.rank == 0:
-    print(json.dumps(list(csv.DictReader(open(OUT + "/timeseries.csv")))))
-"""
-
-
 @pytest.mark.mpi
 def test_run_under_mpi_matches_serial(tmp_path, mpi_runner):
     """The same run on 2 ranks: same sub-iteration counts, diagnostics to 1e-10 (measured 1e-13)."""
-    case = load_case(builtin_case_files()["falling-ball-case1"], COARSE + ["time.end=0.0008"])
-    run(case, tmp_path / "serial", quiet=True)
-    serial = _rows(tmp_path / "serial" / "timeseries.csv")
-    code = f"COARSE = {COARSE!r}\nOUT = {str(tmp_path / 'mpi')!r}\n" + MPI_RUN
-    parallel = mpi_runner(code)
+    sets = COARSE + ["time.end=0.0008"]
+    serial = run_case_rows("falling-ball-case1", sets, tmp_path / "serial")
+    parallel = mpi_runner(run_case_rows, name="falling-ball-case1", sets=sets, out=str(tmp_path / "mpi"))
     assert len(parallel) == len(serial) == 4
     for rp, rs in zip(parallel, serial):
         assert rp["subiterations"] == rs["subiterations"]
@@ -185,7 +165,7 @@ def test_courant_cap_limits_the_step(tmp_path):
 
     case = load_case(builtin_case_files()["falling-ball-case1"], COARSE + ["time.end=0.0012", "time.cfl=1e-4"])
     run(case, tmp_path / "cfl", quiet=True)
-    rows = _rows(tmp_path / "cfl" / "timeseries.csv")
+    rows = read_rows(tmp_path / "cfl" / "timeseries.csv")
     dts = [float(r["dt"]) for r in rows]
     assert dts[0] == pytest.approx(2e-4)
     assert all(d < 2e-4 for d in dts[1:]) and len(dts) > 6
@@ -244,7 +224,7 @@ def test_two_bodies_get_sharp_columns_each(tmp_path):
               '{shape = "circle", center = [0.72, 0.55], radius = 0.1}]')  # fmt: skip
     sets = COARSE + ["domain.cells=[24, 24]", "physics.eps=0.05", "time.end=0.0004", bodies]
     run(load_case(builtin_case_files()["falling-ball-case1"], sets), tmp_path, quiet=True)
-    row = _rows(tmp_path / "timeseries.csv")[-1]
+    row = read_rows(tmp_path / "timeseries.csv")[-1]
     a0, a1 = float(row["sharp_area"]), float(row["sharp_area_1"])
     assert a0 == pytest.approx(math.pi * 0.15**2, rel=0.03) and a1 == pytest.approx(math.pi * 0.1**2, rel=0.05)
     assert float(row["sharp_centroid_x"]) == pytest.approx(0.3, abs=2e-3)

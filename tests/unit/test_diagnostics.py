@@ -326,20 +326,16 @@ def test_lattice_neighbour_pairs():
         assert dist.max() <= math.sqrt(2.0) / degree + 1e-12
 
 
-_MPI_CODE = """
-import json, sys
-from mpi4py import MPI
-sys.path.insert(0, "tests/unit")
-import test_diagnostics as T
-problem = T._make_problem(T.BALL, T._disc)
-diag = T.Diagnostics(problem)
-rows = [diag(1e-3)]
-for info in T.time_steps(problem, dt=1e-3, t_end=2e-3 * (1 + 1e-12), control=T.SubIterationControl()):
-    rows.append(diag(info.dt))
-per_rank = MPI.COMM_WORLD.gather(rows)
-if MPI.COMM_WORLD.rank == 0:
-    print(json.dumps({"same_on_ranks": all(r == per_rank[0] for r in per_rank), "rows": rows}))
-"""
+def _diagnostics_on_ranks() -> dict:
+    """The falling ball's diagnostics at the start and after 2 steps, run under
+    ``mpiexec`` by the test below: the rows and whether every rank has the same."""
+    problem = _make_problem(BALL, _disc)
+    diag = Diagnostics(problem)
+    rows = [diag(1e-3)]
+    for info in time_steps(problem, dt=1e-3, t_end=2e-3 * (1 + 1e-12), control=SubIterationControl()):
+        rows.append(diag(info.dt))
+    per_rank = MPI.COMM_WORLD.allgather(rows)
+    return {"same_on_ranks": all(r == per_rank[0] for r in per_rank), "rows": rows}
 
 
 @pytest.mark.mpi
@@ -348,7 +344,7 @@ def test_mpi_matches_serial(mpi_runner, falling_ball):
     (measured: relative differences ≤ 1e-10 except the small differences of large
     numbers: energy_balance_residual_discrete 6e-9 — from the parallel solves within
     the sub-iteration tolerance; the gaps agree exactly)."""
-    result = mpi_runner(_MPI_CODE)
+    result = mpi_runner(_diagnostics_on_ranks)
     assert result["same_on_ranks"]
     start, rows = falling_ball
     serial = [start] + [o for _, o in rows[:2]]

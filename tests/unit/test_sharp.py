@@ -368,20 +368,16 @@ def test_columns_in_diagnostics():
 
 
 # --- parallel -------------------------------------------------------------------------
-_MPI_CODE = """
-import json, sys
-from mpi4py import MPI
-sys.path.insert(0, "tests/unit")
-import test_sharp as T
-fields = T.disc_fields(96)
-outs = [T.SharpDiagnostics(fields, subdivisions=s)() for s in (0, 2)]
-fields = T._Fields(T.dmesh.create_unit_square(MPI.COMM_WORLD, 96, 96), T._two_discs, T._uniform(T.U))
-sharp = T.SharpDiagnostics(fields, centers=[(0.25, 0.35), (0.8, 0.6)])
-outs += [sharp(), sharp()]
-per_rank = MPI.COMM_WORLD.gather(outs)
-if MPI.COMM_WORLD.rank == 0:
-    print(json.dumps({"same_on_ranks": all(r == per_rank[0] for r in per_rank), "outs": outs}))
-"""
+def _sharp_on_ranks() -> dict:
+    """The disc (s = 0 and 2) and the two bodies (two calls), run under ``mpiexec`` by
+    the test below: the outputs and whether every rank has the same."""
+    fields = disc_fields(96)
+    outs = [SharpDiagnostics(fields, subdivisions=s)() for s in (0, 2)]
+    fields = _Fields(dmesh.create_unit_square(MPI.COMM_WORLD, 96, 96), _two_discs, _uniform(U))
+    sharp = SharpDiagnostics(fields, centers=[(0.25, 0.35), (0.8, 0.6)])
+    outs += [sharp(), sharp()]
+    per_rank = MPI.COMM_WORLD.allgather(outs)
+    return {"same_on_ranks": all(r == per_rank[0] for r in per_rank), "outs": outs}
 
 
 @pytest.mark.mpi
@@ -389,7 +385,7 @@ def test_mpi_matches_serial(mpi_runner, disc):
     """2 ranks against serial, the disc (s = 0 and 2) and the two bodies (two calls):
     every column to 1e-12 (measured: ≤ 2.6e-14 relative, 1.4e-14 absolute, the
     summation order; the largest in the velocities), identical on both ranks."""
-    result = mpi_runner(_MPI_CODE)
+    result = mpi_runner(_sharp_on_ranks)
     assert result["same_on_ranks"]
     fields, res = disc
     mesh = dmesh.create_unit_square(MPI.COMM_WORLD, 96, 96)

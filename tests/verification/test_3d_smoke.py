@@ -15,6 +15,7 @@ import dolfinx.fem as fem
 import numpy as np
 import pytest
 import ufl
+from conftest import run_case_rows
 from dolfinx import mesh as dmesh
 from mpi4py import MPI
 
@@ -111,36 +112,15 @@ def test_iterative_solver_path_matches_direct_on_the_3d_sphere(tmp_path, velocit
     assert float(rows["iterative"][-1]["velocity_z"]) < 0.0
 
 
-MPI_SPHERE = """
-from mpi4py import MPI
-import csv, json
-from diffuse_fsi.cases import builtin_case_files
-from diffuse_fsi.config import load_case
-from diffuse_fsi.drivers.run import run
-case = load_case(builtin_case_files()["falling-sphere-3d"], ["output.figures=false"], preset="tiny")
-run(case, OUT, quiet=True)
-if MPI.COMM_WORLD.rank == 0:
-    print(json.dumps(list(csv.DictReader(open(OUT + "/timeseries.csv")))))
-"""
-
-
 @pytest.mark.mpi
 def test_iterative_3d_sphere_on_two_ranks_matches_serial_direct(tmp_path, mpi_runner):
     """The fully iterative 3D case on 2 ranks (its block-Jacobi ILU blocks now split
     across ranks) gives the serial MUMPS time series to 1e-8."""
-    import csv
-
-    from diffuse_fsi.cases import builtin_case_files
-    from diffuse_fsi.config import load_case
-    from diffuse_fsi.drivers.run import run
-
     lu = '{pc_type="lu", ksp_type="preonly"}'
-    direct = load_case(builtin_case_files()["falling-sphere-3d"], ["output.figures=false"]
-                       + [f"solvers.{s}={lu}" for s in ("navier_stokes", "elastic_tensor", "cahn_hilliard")], preset="tiny")  # fmt: skip
-    run(direct, tmp_path / "direct", quiet=True)
-    with open(tmp_path / "direct" / "timeseries.csv", newline="") as fh:
-        serial = list(csv.DictReader(fh))
-    parallel = mpi_runner(f"OUT = {str(tmp_path / 'mpi')!r}\n" + MPI_SPHERE)
+    direct = ["output.figures=false"] + [f"solvers.{s}={lu}" for s in ("navier_stokes", "elastic_tensor", "cahn_hilliard")]
+    serial = run_case_rows("falling-sphere-3d", direct, tmp_path / "direct", preset="tiny")
+    parallel = mpi_runner(run_case_rows, name="falling-sphere-3d", sets=["output.figures=false"],
+                          out=str(tmp_path / "mpi"), preset="tiny")  # fmt: skip
     assert len(parallel) == len(serial) == 3
     for rp, rs in zip(parallel, serial):
         assert rp["status"] == "converged"

@@ -77,32 +77,30 @@ def test_v_horizontal_centreline_ghia(cavity):
     assert err.max() < V_TOL, np.column_stack([cavity.x, GHIA_RE100_V[:, 1], cavity.v]).round(5)
 
 
-PROBE_CODE = """
-import json
-import numpy as np
-from mpi4py import MPI
-import dolfinx.fem as fem
-from dolfinx import mesh as dmesh
-from diffuse_fsi.probes import evaluate
-comm = MPI.COMM_WORLD
-msh = dmesh.create_unit_square(comm, 7, 5, diagonal=dmesh.DiagonalType.crossed)
-V = fem.functionspace(msh, ("Lagrange", 2, (2,)))
-u = fem.Function(V)
-u.interpolate(lambda x: np.vstack([x[0] ** 2 + 2 * x[1], x[0] * x[1] - 1]))
-s = np.linspace(0.0, 1.0, 41)
-pts = np.vstack([np.column_stack([np.full_like(s, 0.5), s]), np.column_stack([s, np.full_like(s, 0.5)])])
-val = evaluate(u, pts)
-same = comm.allreduce(float(np.abs(val - comm.bcast(val, root=0)).max()), op=MPI.MAX)
-exact = np.column_stack([pts[:, 0] ** 2 + 2 * pts[:, 1], pts[:, 0] * pts[:, 1] - 1])
-if comm.rank == 0:
-    print(json.dumps({"err": float(np.abs(val - exact).max()), "same": same, "shape": list(val.shape)}))
-"""
+def _probes_on_ranks() -> dict:
+    """A P2 field evaluated on the two centrelines (run under ``mpiexec`` by the test
+    below): the largest error, the largest difference between ranks, the shape."""
+    import dolfinx.fem as fem
+    from dolfinx import mesh as dmesh
+
+    from diffuse_fsi.probes import evaluate
+
+    comm = MPI.COMM_WORLD
+    msh = dmesh.create_unit_square(comm, 7, 5, diagonal=dmesh.DiagonalType.crossed)
+    u = fem.Function(fem.functionspace(msh, ("Lagrange", 2, (2,))))
+    u.interpolate(lambda x: np.vstack([x[0] ** 2 + 2 * x[1], x[0] * x[1] - 1]))
+    s = np.linspace(0.0, 1.0, 41)
+    pts = np.vstack([np.column_stack([np.full_like(s, 0.5), s]), np.column_stack([s, np.full_like(s, 0.5)])])
+    val = evaluate(u, pts)
+    same = comm.allreduce(float(np.abs(val - comm.bcast(val, root=0)).max()), op=MPI.MAX)
+    exact = np.column_stack([pts[:, 0] ** 2 + 2 * pts[:, 1], pts[:, 0] * pts[:, 1] - 1])
+    return {"err": float(np.abs(val - exact).max()), "same": same, "shape": list(val.shape)}
 
 
 @pytest.mark.mpi
 def test_probes_under_mpi(mpi_runner):
     """Point values on 2 ranks (points on partition boundaries and on ∂Ω): exact for a
     P2 field, identical on every rank."""
-    out = mpi_runner(PROBE_CODE)
+    out = mpi_runner(_probes_on_ranks)
     assert out["shape"] == [82, 2]
     assert out["err"] < 1e-12 and out["same"] == 0.0, out

@@ -63,21 +63,15 @@ def test_capped_quadrature_keeps_the_errors(serial_results):
             assert getattr(capped, key) == pytest.approx(getattr(estimated, key), rel=1e-4), (lv, key)
 
 
-MPI_CODE = """
-import json
-from mpi4py import MPI
-from diffuse_fsi import load_case
-from diffuse_fsi.mms import run_level
-out = {name: [run_level(load_case(name), lv).summary() for lv in LEVELS] for name in ("mms-case1", "mms-case2")}
-if MPI.COMM_WORLD.rank == 0:
-    print(json.dumps(out))
-"""
+def _levels_on_ranks(levels: list[int]) -> dict[str, list[dict]]:
+    """Both cases' level summaries (run under ``mpiexec`` by the test below)."""
+    return {name: [run_level(load_case(name), lv).summary() for lv in levels] for name in ("mms-case1", "mms-case2")}
 
 
 @pytest.mark.mpi
 def test_mpi_matches_serial(serial_results, mpi_runner):
     """The same study on 2 ranks gives the serial errors to relative 1e-8 and the same sub-iteration counts."""
-    parallel = mpi_runner(f"LEVELS = {LEVELS!r}\n" + MPI_CODE)
+    parallel = mpi_runner(_levels_on_ranks, levels=list(LEVELS))
     assert_levels_match(parallel, serial_results, KEYS)
 
 

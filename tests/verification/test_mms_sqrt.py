@@ -101,19 +101,13 @@ def test_sqrt_conformation_rates_on_levels_2_and_3(name):
         assert r.statuses == {"converged": r.steps}, r.statuses
 
 
-MPI_CODE = """
-import json
-from mpi4py import MPI
-from diffuse_fsi import load_case
-from diffuse_fsi.mms import run_level
-out = {name: [run_level(load_case(name, SQRT + EXTRA[name]), 1).summary()] for name in EXTRA}
-if MPI.COMM_WORLD.rank == 0:
-    print(json.dumps(out))
-"""
+def _level1_on_ranks() -> dict[str, list[dict]]:
+    """Level 1 of both cases with the square root (run under ``mpiexec`` by the test below)."""
+    return {name: [run_level(load_case(name, SQRT + EXTRA[name]), 1).summary()] for name in EXTRA}
 
 
 @pytest.mark.mpi
 def test_sqrt_conformation_mpi_matches_serial(sqrt_results, mpi_runner):
     """Level 1 of both cases on 2 ranks: the serial errors to relative 1e-8, the same sweeps."""
-    parallel = mpi_runner(f"SQRT = {SQRT!r}\nEXTRA = {EXTRA!r}\n" + MPI_CODE)
+    parallel = mpi_runner(_level1_on_ranks)
     assert_levels_match(parallel, sqrt_results, KEYS)
