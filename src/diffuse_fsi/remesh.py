@@ -15,9 +15,9 @@ The mesh is a deterministic function of (base mesh, interface points, rank
 count); checkpoints store the points, so a restart rebuilds the same mesh.
 
 Transfer (:func:`transfer`): levels n and n−1 of (φ, m), B and (v, p) are
-interpolated node-wise onto the new spaces (``Function.interpolate_nonmatching``,
-parallel), then the mass correction (:meth:`FSIProblem.correct_mass`) restores
-∫φ on both levels.
+interpolated node-wise onto the new spaces (the old fields evaluated at the new
+Lagrange nodes, in parallel), then the mass correction
+(:meth:`FSIProblem.correct_mass`) restores ∫φ on both levels.
 """
 
 from __future__ import annotations
@@ -25,10 +25,9 @@ from __future__ import annotations
 from typing import Any
 
 import dolfinx.fem as fem
+import dolfinx.geometry as geometry
 import numpy as np
 from mpi4py import MPI
-
-from diffuse_fsi import mesh as meshing
 
 #: |φ| below which a φ node counts as an interface point (|d| ≲ 0.78 ε for tanh)
 INTERFACE_LEVEL = 0.5
@@ -102,20 +101,107 @@ def distance_to_points(points: np.ndarray, chunk: int = 4096, cutoff: float = np
     return distance
 
 
-class _Interpolator:
-    """Non-matching interpolation from ``V_from`` to ``V_to`` (another mesh); the
-    point ownership data (the expensive part: locating the nodes of V_to in the old
-    mesh) is computed once and reused for every time level (and, in :func:`transfer`,
-    for every target space with the same interpolation points)."""
+#: absolute padding of the old cells' bounding boxes when the new nodes are located
+PADDING = 1e-11
 
-    def __init__(self, V_to: fem.FunctionSpace, V_from: fem.FunctionSpace) -> None:
-        tdim = V_to.mesh.topology.dim
-        imap = V_to.mesh.topology.index_map(tdim)
-        self.cells = np.arange(imap.size_local + imap.num_ghosts, dtype=np.int32)
-        self.data = fem.create_interpolation_data(V_to, V_from, self.cells, padding=1e-11)
+
+class NodeLocation:
+    """Where the owned nodes of a Lagrange space on a new mesh lie in an old mesh, and
+    the exchange that brings values at them to their owners.
+
+    The owned nodes (one point per node, not per cell: a third of the points of
+    ``fem.create_interpolation_data`` for P2 triangles, a sixth for P1) are located by
+    :func:`dolfinx.geometry.determine_point_ownership`; each rank then evaluates the
+    old fields at the points it was sent, in its own cells, and returns the values
+    with one ``Alltoallv``. A located point set serves every space whose owned nodes
+    are the same points (φ, m and v; p and B): :meth:`permutation` maps them.
+    """
+
+    def __init__(self, V_to: fem.FunctionSpace, mesh_from: Any) -> None:
+        self.comm = V_to.mesh.comm
+        self.x = owned_nodes(V_to)
+        own = geometry.determine_point_ownership(mesh_from, self.x, PADDING)
+        src = np.asarray(own.src_owner)
+        lost = int(self.comm.allreduce(int(np.count_nonzero(src < 0)), op=MPI.SUM))
+        if lost:
+            raise RuntimeError(f"{lost} nodes of the new mesh lie outside the old one")
+        size = self.comm.size
+        #: the points this rank evaluates for others (and itself), and its cells there
+        self.points = np.asarray(own.dest_points, dtype=np.float64).reshape(-1, 3)
+        self.cells = np.asarray(own.dest_cells, dtype=np.int32)
+        self.send_counts = np.bincount(np.asarray(own.dest_owner), minlength=size)
+        self.recv_counts = np.bincount(src, minlength=size)
+        # values arrive grouped by the evaluating rank, in the order the nodes were sent
+        self.order = np.argsort(src, kind="stable")
+
+    def permutation(self, V_to: fem.FunctionSpace) -> np.ndarray | None:
+        """``perm`` with node ``perm[k]`` of ``V_to`` at located point k (None: the
+        owned nodes of ``V_to`` are other points)."""
+        x = owned_nodes(V_to)
+        if x.shape != self.x.shape:
+            return None
+        if np.array_equal(x, self.x):
+            return np.arange(len(x))
+        mine, theirs = np.lexsort(self.x.T[::-1]), np.lexsort(x.T[::-1])
+        if not np.array_equal(x[theirs], self.x[mine]):
+            return None
+        perm = np.empty(len(x), dtype=np.int64)
+        perm[mine] = theirs
+        return perm
+
+    def values(self, src: fem.Function) -> np.ndarray:
+        """``src`` at the located points, shape (owned nodes, value size), in the
+        order of the points."""
+        width = int(np.prod(src.function_space.value_shape, dtype=int))
+        local = src.eval(self.points, self.cells).reshape(len(self.points), width)
+        out = np.empty((len(self.x), width), dtype=np.float64)
+        self.comm.Alltoallv(
+            [np.ascontiguousarray(local), (self.send_counts * width, None), MPI.DOUBLE],
+            [out, (self.recv_counts * width, None), MPI.DOUBLE],
+        )
+        result = np.empty_like(out)
+        result[self.order] = out
+        return result
+
+
+def owned_nodes(V: fem.FunctionSpace) -> np.ndarray:
+    """The coordinates (n, 3) of the owned nodes of a Lagrange space."""
+    return V.tabulate_dof_coordinates()[: V.dofmap.index_map.size_local]
+
+
+def block_components(V: fem.FunctionSpace) -> np.ndarray:
+    """For each component of a node's block of ``V``, its index in the flattened value
+    (row-major): the identity, except for symmetric tensors, whose block holds
+    d(d+1)/2 components of the d × d value."""
+    bs, shape = V.dofmap.index_map_bs, tuple(V.value_shape)
+    width = int(np.prod(shape, dtype=int))
+    if bs == width:
+        return np.arange(bs)
+    # a field whose entry (i, j) is the code of the unordered pair {i, j}
+    d = shape[0]
+    code = np.array([[min(i, j) * d + max(i, j) for j in range(d)] for i in range(d)], dtype=np.float64)
+    probe = fem.Function(V)
+    probe.interpolate(lambda x: np.tile(code.reshape(-1, 1), (1, x.shape[1])))
+    if probe.x.array.size < bs:  # no node on this rank: nothing to map
+        return np.arange(bs)
+    pairs = np.rint(probe.x.array[:bs]).astype(int)
+    return (pairs // d) * d + pairs % d
+
+
+class _Interpolator:
+    """Nodal interpolation from ``V_from`` to ``V_to`` (Lagrange spaces, another mesh):
+    the new owned nodes' values are the old field at their points (exact for the
+    nodal interpolant), through a shared :class:`NodeLocation`."""
+
+    def __init__(self, V_to: fem.FunctionSpace, location: NodeLocation, perm: np.ndarray) -> None:
+        self.location, self.perm = location, perm
+        self.bs = V_to.dofmap.index_map_bs
+        self.components = block_components(V_to)
 
     def __call__(self, dst: fem.Function, src: fem.Function) -> None:
-        dst.interpolate_nonmatching(src, self.cells, self.data)
+        values = self.location.values(src)[:, self.components]
+        blocks = dst.x.array.reshape(-1, self.bs)
+        blocks[self.perm] = values
         dst.x.scatter_forward()
 
 
@@ -128,14 +214,16 @@ def transfer(old: Any, new: Any) -> dict[str, float]:
     # (mixed group, dof map of the sub-field, collapsed space of the sub-field)
     fields = [("ch", "map_phi", "V_phi"), ("ch", "map_m", "V_m"), ("ns", "map_v", "V_v"), ("ns", "map_p", "V_p")]
     defects = {}
-    # one set-up per set of interpolation points (P2: φ, m, v; P1: p, B), all on the old mesh
-    made: dict[bytes, _Interpolator] = {}
+    # one location per set of owned nodes (P2: φ, m, v; P1: p, B), all in the old mesh
+    located: list[NodeLocation] = []
 
     def interpolator(V_to: fem.FunctionSpace, V_from: fem.FunctionSpace) -> _Interpolator:
-        key = V_to.element.interpolation_points.tobytes()
-        if key not in made:
-            made[key] = _Interpolator(V_to, V_from)
-        return made[key]
+        for location in located:
+            perm = location.permutation(V_to)
+            if perm is not None:
+                return _Interpolator(V_to, location, perm)
+        located.append(NodeLocation(V_to, V_from.mesh))
+        return _Interpolator(V_to, located[-1], np.arange(len(located[-1].x)))
 
     for group, map_name, space in fields:
         interpolate = interpolator(getattr(new, space), getattr(old, space))

@@ -1,0 +1,113 @@
+"""Cost of carrying the fields to a new mesh at a remesh: the nodal transfer of
+:mod:`diffuse_fsi.remesh` (the owned nodes located once per node set) against DOLFINx's
+non-matching interpolation (the interpolation points of every cell, located once per
+element type), on the meshes of a case.
+
+    .venv/bin/python bench/transfer_cost.py [--case falling-ball-case1] [--preset medium] [--shift 0.006]
+    .venv/bin/mpiexec -n 2 .venv/bin/python bench/transfer_cost.py
+
+The old mesh is the case's initial one, the new one is refined around the interface
+points moved down by ``--shift``. Both methods carry levels n and n−1 of φ, m, v, p and
+B; the script prints their times (the slower rank's) and the largest difference of the
+results. Nothing here is a test; run it on an idle machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import dolfinx.fem as fem
+import numpy as np
+from mpi4py import MPI
+
+from diffuse_fsi import remesh
+from diffuse_fsi.cases import adapted_mesh, build_problem, builtin_case_files
+from diffuse_fsi.config import load_case
+
+FIELDS = [("ch", "map_phi", "V_phi"), ("ch", "map_m", "V_m"), ("ns", "map_v", "V_v"), ("ns", "map_p", "V_p")]
+
+
+def _sources(problem) -> list[tuple[str, fem.Function]]:
+    """(space name, field) for levels n and n−1 of every transferred field."""
+    out = []
+    for group, map_name, space in FIELDS:
+        for key in ("n", "nm1"):
+            f = fem.Function(getattr(problem, space))
+            f.x.array[:] = getattr(problem, group)[key].x.array[getattr(problem, map_name)]
+            f.x.scatter_forward()
+            out.append((space, f))
+    out += [("V_B", problem.B[key]) for key in ("n", "nm1")]
+    return out
+
+
+def nonmatching(old, new, sources) -> list[np.ndarray]:
+    tdim = new.mesh.topology.dim
+    imap = new.mesh.topology.index_map(tdim)
+    cells = np.arange(imap.size_local + imap.num_ghosts, dtype=np.int32)
+    made, out = {}, []
+    for space, src in sources:
+        V_to = getattr(new, space)
+        key = V_to.element.interpolation_points.tobytes()
+        if key not in made:
+            made[key] = fem.create_interpolation_data(V_to, getattr(old, space), cells, padding=remesh.PADDING)
+        dst = fem.Function(V_to)
+        dst.interpolate_nonmatching(src, cells, made[key])
+        dst.x.scatter_forward()
+        out.append(dst.x.array.copy())
+    return out
+
+
+def nodal(old, new, sources) -> list[np.ndarray]:
+    located: list[remesh.NodeLocation] = []
+    out = []
+    for space, src in sources:
+        V_to = getattr(new, space)
+        interpolate = None
+        for location in located:
+            perm = location.permutation(V_to)
+            if perm is not None:
+                interpolate = remesh._Interpolator(V_to, location, perm)
+                break
+        if interpolate is None:
+            located.append(remesh.NodeLocation(V_to, old.mesh))
+            interpolate = remesh._Interpolator(V_to, located[-1], np.arange(len(located[-1].x)))
+        dst = fem.Function(V_to)
+        interpolate(dst, src)
+        out.append(dst.x.array.copy())
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--case", default="falling-ball-case1")
+    ap.add_argument("--preset", default=None)
+    ap.add_argument("--shift", type=float, default=0.006, help="downward shift of the interface points")
+    ap.add_argument("--repeat", type=int, default=2)
+    args = ap.parse_args()
+    comm = MPI.COMM_WORLD
+    case = load_case(builtin_case_files()[args.case], ["output.figures=false"], preset=args.preset)
+    old = build_problem(case, comm)
+    points = remesh.interface_points(old)
+    points[:, 1] -= args.shift
+    new = build_problem(case, comm, msh=adapted_mesh(case, points, comm))
+    sources = _sources(old)
+    cells = [p.mesh.topology.index_map(p.mesh.topology.dim).size_global for p in (old, new)]
+    if comm.rank == 0:
+        print(f"{args.case} {args.preset or ''}: {cells[0]} -> {cells[1]} cells, {comm.size} rank(s)")
+    for _ in range(args.repeat):
+        times, results = {}, {}
+        for name, method in (("non-matching", nonmatching), ("nodal", nodal)):
+            comm.Barrier()
+            t0 = time.perf_counter()
+            results[name] = method(old, new, sources)
+            times[name] = comm.allreduce(time.perf_counter() - t0, op=MPI.MAX)
+        diff = max(float(np.abs(a - b).max(initial=0.0)) for a, b in zip(results["nodal"], results["non-matching"]))
+        diff = comm.allreduce(diff, op=MPI.MAX)
+        if comm.rank == 0:
+            print(f"  non-matching {times['non-matching']:.2f} s, nodal {times['nodal']:.2f} s "
+                  f"({times['non-matching'] / times['nodal']:.2f}x), largest difference {diff:.1e}")  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
