@@ -1,7 +1,7 @@
 """MUMPS factorisation time under ordering and compression options, on the
 Navier–Stokes and Cahn–Hilliard matrices of the first step of a case.
 
-    .venv/bin/python bench/mumps_options.py [--case falling-ball-case1] [--preset medium]
+    .venv/bin/python bench/mumps_options.py [--case falling-ball-case1] [--preset medium] [--variants default,METIS]
 
 For each variant: the first set-up (analysis + factorisation), a numerical
 re-factorisation of the same matrix, one solve and its relative residual. Nothing
@@ -34,7 +34,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--case", default="falling-ball-case1")
     ap.add_argument("--preset", default="medium")
+    ap.add_argument("--variants", default=",".join(VARIANTS), help="comma-separated labels of VARIANTS to run")
     args = ap.parse_args()
+    chosen = {label: VARIANTS[label] for label in args.variants.split(",")}
     case = cases.load_builtin_or_file(args.case, [], preset=args.preset)
     problem = cases.build_problem(case)
     problem.prepare_step(0.0, case.time.dt)
@@ -48,7 +50,7 @@ def main() -> None:
         b = solver.b.duplicate()
         b.setRandom()
         x, r = b.duplicate(), b.duplicate()
-        for i, (label, extra) in enumerate(VARIANTS.items()):
+        for i, (label, extra) in enumerate(chosen.items()):
             prefix = f"mumps_bench_{solver.name}_{i}_"
             opts = PETSc.Options()
             for key, value in {"ksp_type": "preonly", "pc_type": "lu", "pc_factor_mat_solver_type": "mumps", **extra}.items():

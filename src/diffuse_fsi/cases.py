@@ -115,8 +115,11 @@ def check_resolution(case: Case, msh: Any) -> float:
         raise ConfigError(f"physics.eps: {exc}") from None
 
 
-def build_problem(case: Case, comm: MPI.Comm = MPI.COMM_WORLD, msh: Any = None, timer: Any = None) -> FSIProblem:
-    """Mesh, boundary conditions and initial data of ``case`` -> an initialised FSIProblem."""
+def build_problem(
+    case: Case, comm: MPI.Comm = MPI.COMM_WORLD, msh: Any = None, timer: Any = None, form_cache: Any = None
+) -> FSIProblem:
+    """Mesh, boundary conditions and initial data of ``case`` -> an initialised FSIProblem
+    (with ``form_cache``, a previous problem's compiled forms: a rebuild on another mesh)."""
     if msh is None:
         msh = build_mesh(case, comm)
         check_resolution(case, msh)
@@ -169,7 +172,7 @@ def build_problem(case: Case, comm: MPI.Comm = MPI.COMM_WORLD, msh: Any = None, 
     problem = FSIProblem(
         msh, case.physics, initial=InitialData(phi=phi0), velocity_bcs=velocity_bcs, phase_bcs=phase_bcs,
         mass_correction=case.numerics.mass_correction and bool(case.bodies or case.initial.phi),
-        timer=timer, **_numerics(case),
+        timer=timer, form_cache=form_cache, **_numerics(case),
     )  # fmt: skip
     problem.increment_floor = case.subiterations.increment_floor
     return problem
@@ -258,7 +261,7 @@ def rebuild_on_interface(case: Case, problem: Any, comm: MPI.Comm, timer: Any) -
         msh = adapted_mesh(case, points, comm)
     t1 = time.perf_counter()
     with timer("remesh", "build"):
-        new = build_problem(case, comm, msh=msh, timer=timer)
+        new = build_problem(case, comm, msh=msh, timer=timer, form_cache=problem.form_cache)
     t2 = time.perf_counter()
     with timer("remesh", "transfer"):
         defects = remesh.transfer(problem, new)

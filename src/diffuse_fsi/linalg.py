@@ -32,12 +32,15 @@ system (see :func:`paired_rows`). The solution is unchanged (columns are not per
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any, Sequence
 
 import dolfinx.fem as fem
 import dolfinx.fem.petsc as fem_petsc
 import numpy as np
 import ufl
+import ufl.algorithms.analysis as ufl_analysis
 from petsc4py import PETSc
 
 from diffuse_fsi.timing import PhaseTimer
@@ -49,33 +52,172 @@ DIRECT: dict[str, Any] = {
 }
 
 
+@dataclass(frozen=True)
+class SystemForms:
+    """The compiled forms of one linear solve ``a(u, w) = L(w) + L_step(w)``, and the
+    residual ``R = L − a(u, ·)`` of its defect corrections (None when not needed)."""
+
+    a: fem.Form
+    L: fem.Form
+    L_step: fem.Form | None = None
+    R: fem.Form | None = None
+
+
+def system_forms(
+    a: Any, L: Any, u: fem.Function, *, L_step: Any | None = None, residual: bool = False,
+    jit_options: dict[str, Any] | None = None,
+) -> SystemForms:  # fmt: skip
+    """Compile the UFL forms a, L (and L_step, and with ``residual`` R = L − a(u, ·))."""
+    return SystemForms(
+        fem.form(a, jit_options=jit_options),
+        fem.form(L, jit_options=jit_options),
+        fem.form(L_step, jit_options=jit_options) if L_step is not None else None,
+        fem.form(L - ufl.action(a, u), jit_options=jit_options) if residual else None,
+    )
+
+
+class FormCache:
+    """Compiled forms kept for the rebuilds of a problem on other meshes.
+
+    A problem rebuilt on a new mesh (a remesh) writes the same UFL forms over new
+    functions, constants and spaces. The first time a key is seen its forms are
+    made, rewritten over placeholder coefficients, constants and arguments (so that
+    the cache keeps no mesh and no field alive) and compiled
+    (``fem.compile_form``); every time, :func:`fem.create_form` binds the compiled forms
+    to the data at hand. A rebuild then skips UFL's processing of the forms (the
+    splitting into ``lhs``/``rhs``, derivative expansion, signatures and the JIT
+    lookup: about 1.5 s for the falling ball's four solves, independent of the mesh).
+
+    The data of a call (``data``: the forms or expressions the made forms are built
+    from) is matched to that of the first call by the order of creation of its
+    coefficients and constants, and checked element by element and shape by shape;
+    data that does not match is compiled afresh under the same key.
+    """
+
+    def __init__(self, comm: Any, jit_options: dict[str, Any] | None = None) -> None:
+        self.comm, self.jit_options = comm, jit_options
+        self._entries: dict[str, _CompiledEntry] = {}
+        #: calls served from compiled forms (``hits``) and compiled afresh (``misses``)
+        self.hits, self.misses = 0, 0
+
+    def system(
+        self, key: str, F: Any, u: fem.Function, *, L_step: Any | None = None, residual: bool = False
+    ) -> SystemForms:
+        """The :class:`SystemForms` of the residual form ``F`` (bilinear in the unknown:
+        a = lhs(F), L = rhs(F)) for the solution ``u``."""
+        data = (F, u) if L_step is None else (F, u, L_step)
+
+        def make() -> dict[str, Any]:
+            a, L = ufl.lhs(F), ufl.rhs(F)
+            out = {"a": a, "L": L}
+            if L_step is not None:
+                out["L_step"] = L_step
+            if residual:
+                out["R"] = L - ufl.action(a, u)
+            return out
+
+        return SystemForms(**self.forms(key, make, data))
+
+    def forms(self, key: str, make: Callable[[], dict[str, Any]], data: Sequence[Any]) -> dict[str, fem.Form]:
+        """The forms ``make()`` builds from ``data``, compiled once per key."""
+        coefficients, constants, arguments = _terminals(data)
+        entry = self._entries.get(key)
+        if entry is None or not entry.matches(coefficients, constants):
+            entry = self._entries[key] = _CompiledEntry(self.comm, make(), coefficients, constants, self.jit_options)
+            self.misses += 1
+        else:
+            self.hits += 1
+        return entry.bind(coefficients, constants, arguments)
+
+
+def _terminals(data: Sequence[Any]) -> tuple[list[Any], list[Any], dict[int, Any]]:
+    """The coefficients and constants of ``data`` in order of creation, and its
+    arguments by number."""
+    coefficients: dict[int, Any] = {}
+    constants: dict[int, Any] = {}
+    arguments: dict[int, Any] = {}
+    for item in data:
+        for c in ufl_analysis.extract_coefficients(item):
+            coefficients[c.count()] = c
+        for k in ufl_analysis.extract_constants(item):
+            constants[k.count()] = k
+        for arg in ufl_analysis.extract_arguments(item):
+            arguments[arg.number()] = arg
+    return ([coefficients[i] for i in sorted(coefficients)], [constants[i] for i in sorted(constants)], arguments)
+
+
+class _CompiledEntry:
+    """Forms compiled over placeholders of their coefficients, constants and arguments."""
+
+    def __init__(
+        self, comm: Any, forms: dict[str, Any], coefficients: list[Any], constants: list[Any],
+        jit_options: dict[str, Any] | None,
+    ) -> None:  # fmt: skip
+        self.elements = [c.ufl_element() for c in coefficients]
+        self.shapes = [k.ufl_shape for k in constants]
+        # placeholders: the compiled forms keep no reference to this mesh's data
+        self.coefficients = [ufl.Coefficient(_abstract_space(c.ufl_function_space())) for c in coefficients]
+        self.constants = [ufl.Constant(k.ufl_domain(), shape=k.ufl_shape) for k in constants]
+        mapping: dict[Any, Any] = dict(zip(coefficients, self.coefficients, strict=True))
+        mapping.update(zip(constants, self.constants, strict=True))
+        _, _, arguments = _terminals(list(forms.values()))
+        for number, arg in arguments.items():
+            mapping[arg] = ufl.Argument(_abstract_space(arg.ufl_function_space()), number, arg.part())
+        self.forms = {name: ufl.replace(f, mapping) for name, f in forms.items()}
+        self.compiled = {name: fem.compile_form(comm, f, jit_options=jit_options) for name, f in self.forms.items()}
+
+    def matches(self, coefficients: list[Any], constants: list[Any]) -> bool:
+        return (
+            [c.ufl_element() for c in coefficients] == self.elements
+            and [k.ufl_shape for k in constants] == self.shapes
+        )
+
+    def bind(self, coefficients: list[Any], constants: list[Any], arguments: dict[int, Any]) -> dict[str, fem.Form]:
+        """The compiled forms bound to this call's data."""
+        cmap = dict(zip(self.coefficients, coefficients, strict=True))
+        kmap = dict(zip(self.constants, constants, strict=True))
+        mesh = next(iter(arguments.values())).ufl_function_space().mesh
+        out = {}
+        for name, f in self.forms.items():
+            spaces = [arguments[arg.number()].ufl_function_space() for arg in f.arguments()]
+            out[name] = fem.create_form(
+                self.compiled[name], spaces, mesh, {},
+                {c: cmap[c] for c in f.coefficients()}, {k: kmap[k] for k in f.constants()},
+            )  # fmt: skip
+        return out
+
+
+def _abstract_space(V: Any) -> ufl.FunctionSpace:
+    """A UFL function space with the element and domain of ``V`` and no mesh data."""
+    return ufl.FunctionSpace(V.mesh.ufl_domain(), V.ufl_element())
+
+
 class LinearSolveError(RuntimeError):
     """A KSP did not converge (the discrete problem reports it to the scheme as a
     failed sweep)."""
 
 
 class LinearSolver:
-    """Solve ``a(u, w) = L(w) + L_step(w)`` for ``u`` with Dirichlet ``bcs``.
+    """Solve ``a(u, w) = L(w) + L_step(w)`` for ``u`` with Dirichlet ``bcs``, from the
+    compiled ``system`` (:func:`system_forms` or :meth:`FormCache.system`).
 
     ``L_step`` (optional) is a linear form that changes only between time steps
     (manufactured forcing, say): it is assembled by :meth:`update_step_terms`
-    and added to every solve of the step.
+    and added to every solve of the step. ``frozen`` solvers need the residual
+    ``system.R``.
     """
 
     def __init__(
         self,
         name: str,
-        a: Any,
-        L: Any,
+        system: SystemForms,
         u: fem.Function,
         bcs: Sequence[fem.DirichletBC] = (),
         *,
-        L_step: Any | None = None,
         petsc_options: dict[str, Any] | None = None,
         nullspace_dofs: np.ndarray | None = None,
         fields: Sequence[tuple[str, np.ndarray]] = (),
         timer: PhaseTimer | None = None,
-        jit_options: dict[str, Any] | None = None,
         frozen: bool = False,
         row_swap: tuple[np.ndarray, np.ndarray] | None = None,
         warm_start: bool = False,
@@ -86,7 +228,9 @@ class LinearSolver:
         self.u = u
         self.bcs = list(bcs)
         self.timer = timer if timer is not None else PhaseTimer()
-        self._compile(a, L, L_step, jit_options, frozen)
+        if frozen and system.R is None:
+            raise ValueError(f"{name}: frozen operators need the residual form R")
+        self.a, self.L, self.L_step, self.R = system.a, system.L, system.L_step, system.R
         self.frozen = frozen
         self._stale = True  # the operator must be assembled (and factorised) at the next solve
         self.counts = {"exact": 0, "corrections": 0}  # solves of each kind so far
@@ -103,15 +247,6 @@ class LinearSolver:
         options = self._options(petsc_options, nullspace_dofs is not None)
         self._create_ksp(options, comm, fields, row_swap, nullspace_dofs is not None)
         self.iterations = 0
-
-    def _compile(self, a: Any, L: Any, L_step: Any | None, jit_options: dict[str, Any] | None, frozen: bool) -> None:
-        """Compile the forms: a, L, L_step and (``frozen``) the residual R = L − a(u, ·)."""
-        with self.timer(self.name, "compile"):
-            self.a = fem.form(a, jit_options=jit_options)
-            self.L = fem.form(L, jit_options=jit_options)
-            self.L_step = fem.form(L_step, jit_options=jit_options) if L_step is not None else None
-            # the residual b − A u of the current forms at the current u (defect correction)
-            self.R = fem.form(L - ufl.action(a, self.u), jit_options=jit_options) if frozen else None
 
     def _setup_nullspace(self, nullspace_dofs: np.ndarray | None, comm: Any) -> None:
         """The constant null space on ``nullspace_dofs`` (if any), and for a direct

@@ -9,7 +9,7 @@ from mpi4py import MPI
 
 import dolfinx.fem as fem
 import dolfinx.mesh as dmesh
-from diffuse_fsi.linalg import LinearSolver
+from diffuse_fsi.linalg import LinearSolver, system_forms
 
 
 def _poisson(frozen: bool):
@@ -27,7 +27,7 @@ def _poisson(frozen: bool):
     bc = fem.dirichletbc(g, fem.locate_dofs_topological(V, 1, facets))
     a = k * ufl.inner(ufl.grad(u), ufl.grad(w)) * ufl.dx + u * w * ufl.dx
     L = ufl.sin(3.0 * x[0]) * ufl.cos(2.0 * x[1]) * w * ufl.dx
-    return LinearSolver("poisson", a, L, uh, [bc], frozen=frozen), k, uh
+    return LinearSolver("poisson", system_forms(a, L, uh, residual=frozen), uh, [bc], frozen=frozen), k, uh
 
 
 def test_defect_corrections_converge_to_the_current_operator():

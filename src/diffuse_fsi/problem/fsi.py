@@ -15,7 +15,7 @@ import numpy as np
 from dolfinx import mesh as dmesh
 from mpi4py import MPI
 
-from diffuse_fsi.linalg import LinearSolver
+from diffuse_fsi.linalg import FormCache, LinearSolver
 from diffuse_fsi.mesh import cell_sizes
 from diffuse_fsi.parameters import Discretisation, Physics, SolverOptions, Stabilisation, SubIterationControl
 from diffuse_fsi.problem.manufactured import ExactSolution, exact_fields
@@ -59,8 +59,12 @@ class FSIProblem:
         mass_correction: bool = False,
         stabilisation: Stabilisation = Stabilisation(),
         frozen_operators: bool = False,
+        form_cache: FormCache | None = None,
     ) -> None:
         self.frozen_operators, self.stabilisation, self.exact = frozen_operators, stabilisation, exact
+        #: the compiled forms; a problem rebuilt on a new mesh (a remesh) shares its
+        #: predecessor's (:class:`~diffuse_fsi.linalg.FormCache`)
+        self.form_cache = form_cache if form_cache is not None else FormCache(mesh.comm)
         self.solver_options, self.mass_correction = solver_options, mass_correction
         self.timer = timer if timer is not None else PhaseTimer()
         self._expose_state(FieldState(mesh, physics, discretisation, body_force))
@@ -73,7 +77,7 @@ class FSIProblem:
         self.pressure_nullspace = pressure_nullspace
         setup = SubproblemSetup(
             self.state, stabilisation, self.exact_fields() if exact is not None else None, solver_options,
-            self.timer, frozen_operators, forcing_quadrature_degree,
+            self.timer, frozen_operators, forcing_quadrature_degree, self.form_cache,
         )  # fmt: skip
         self._expose_subproblems(Subproblems(setup, bcs, pressure_nullspace))
         self.iterates = Iterates(self.state)

@@ -31,7 +31,14 @@ from diffuse_fsi.forms import (
     sqrt_conformation_residual,
 )
 from diffuse_fsi.forms import stabilisation as st
-from diffuse_fsi.linalg import LinearSolveError, LinearSolver, paired_rows
+from diffuse_fsi.linalg import (
+    FormCache,
+    LinearSolveError,
+    LinearSolver,
+    SystemForms,
+    paired_rows,
+    system_forms,
+)
 from diffuse_fsi.parameters import SolverOptions, Stabilisation
 from diffuse_fsi.problem import manufactured as mf
 from diffuse_fsi.problem.state import FieldState, SpaceTimeExpr, owned_size
@@ -146,6 +153,16 @@ class SubproblemSetup:
     frozen: bool
     #: the quadrature degree of the manufactured forcing
     forcing_degree: int = 8
+    #: the compiled forms, kept across rebuilds on new meshes (None: compiled here)
+    forms: FormCache | None = None
+
+    def system(self, name: str, F: Any, u: fem.Function, L_step: Any | None = None) -> SystemForms:
+        """The compiled forms of sub-problem ``name`` with residual form ``F`` (a = lhs F,
+        L = rhs F) and, with frozen operators, the residual of its defect corrections."""
+        with self.timer(name, "compile"):
+            if self.forms is None:
+                return system_forms(ufl.lhs(F), ufl.rhs(F), u, L_step=L_step, residual=self.frozen)
+            return self.forms.system(name, F, u, L_step=L_step, residual=self.frozen)
 
     def dx(self, degree: int = 0) -> ufl.Measure:
         """The cell measure, with ``degree`` the quadrature degree (0: UFL's estimate)."""
@@ -226,8 +243,8 @@ class CahnHilliard:
         if opts.pop("swap_rows", False):
             row_swap = paired_rows(s.map_m, s.map_phi, owned_size(s.W_ch), bcs)
         self.solver = LinearSolver(
-            self.name, ufl.lhs(F), ufl.rhs(F), s.ch["new"], bcs,
-            L_step=L_step, petsc_options=opts, fields=[("phi", s.map_phi), ("m", s.map_m)],
+            self.name, setup.system(self.name, F, s.ch["new"], L_step), s.ch["new"], bcs,
+            petsc_options=opts, fields=[("phi", s.map_phi), ("m", s.map_m)],
             timer=setup.timer, frozen=setup.frozen, row_swap=row_swap,
         )  # fmt: skip
 
@@ -273,8 +290,8 @@ class ElasticTensor:
                 conformation=conformation,
             )  # fmt: skip
         self.solver = LinearSolver(
-            self.name, ufl.lhs(F), ufl.rhs(F), s.B["new"], [],
-            L_step=L_step, petsc_options=setup.options(self.name), timer=setup.timer, frozen=setup.frozen,
+            self.name, setup.system(self.name, F, s.B["new"], L_step), s.B["new"], [],
+            petsc_options=setup.options(self.name), timer=setup.timer, frozen=setup.frozen,
         )  # fmt: skip
         #: (weight, its expression, the B node of each scalar dof, block size) of the damped extrapolation
         self.damping: tuple[fem.Function, fem.Expression, np.ndarray, int] | None = None
@@ -346,8 +363,8 @@ class NavierStokes:
                 elastic_stress=s.physics.elastic_stress, dx=setup.dx(setup.forcing_degree),
             )  # fmt: skip
         self.solver = LinearSolver(
-            self.name, ufl.lhs(F), ufl.rhs(F), s.ns["new"], bcs,
-            L_step=L_step, petsc_options=setup.options(self.name),
+            self.name, setup.system(self.name, F, s.ns["new"], L_step), s.ns["new"], bcs,
+            petsc_options=setup.options(self.name),
             nullspace_dofs=s.map_p if pressure_nullspace else None,
             fields=[("u", s.map_v), ("p", s.map_p)], timer=setup.timer, frozen=setup.frozen,
         )  # fmt: skip
@@ -388,8 +405,13 @@ class Projection:
         phi_half, phi_n = s.level("phi", "new"), s.level("phi", "n")
         momentum = 2.0 * mat.rho(phi_half) * s.level("v", "new") - mat.rho(phi_n) * s.level("v", "n")
         L = ufl.inner(momentum, w) * dx
+        with setup.timer(self.name, "compile"):
+            if setup.forms is None:
+                system = system_forms(a, L, self.v_np1)
+            else:
+                system = SystemForms(**setup.forms.forms(self.name, lambda: {"a": a, "L": L}, (a, L)))
         self.solver = LinearSolver(
-            self.name, a, L, self.v_np1, bcs, petsc_options=setup.options(self.name), timer=setup.timer,
+            self.name, system, self.v_np1, bcs, petsc_options=setup.options(self.name), timer=setup.timer,
             warm_start=True,
         )  # fmt: skip
         self._ns_half, self._ns_n, self._map_v = s.ns["new"], s.ns["n"], s.map_v
