@@ -32,6 +32,7 @@ def test_contact_metrics_of_a_bounce():
     assert m["min_gap"] == 0.01 and m["min_gap_time"] == 4
     assert m["lowest_centroid_y"] == 0.25 and m["lowest_time"] == 4
     assert m["rebound_height"] == pytest.approx(0.2)
+    assert m["rebound_apex_y"] == 0.45 and m["rebound_apex_time"] == 5
     assert m["gap_reopening_after_contact"] == pytest.approx(0.1)
     assert m["final_centroid_y"] == 0.3
 

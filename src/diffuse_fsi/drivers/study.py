@@ -35,7 +35,9 @@ def contact_metrics(rows: Sequence[dict[str, Any]], h_contact: float) -> dict[st
       (one local mesh size), None if never;
     - ``lowest_centroid_y`` and its time;
     - ``rebound_height``: the rise of the centroid after its lowest point (max after
-      − min), 0 if it never rises;
+      − min), 0 if it never rises; ``rebound_apex_y``: that highest centroid after the
+      lowest point, and its time (a position, which converges in ε like the lowest
+      centroid, where their small difference, the rise, need not);
     - ``max_fall_speed`` (−min v_y) and its time; ``reversal_time``: the first t after
       it where v_y ≥ 0 (the bounce, or the stop), None if the body is still falling;
       ``min_gap`` and its time. With a φ = 1 wall (no wetting) a film of the profile
@@ -54,7 +56,8 @@ def contact_metrics(rows: Sequence[dict[str, Any]], h_contact: float) -> dict[st
     gap = [float(r[gap_key]) for r in rows]
     contact = next((ti for ti, g in zip(t, gap) if g < h_contact), None)
     i_min = min(range(len(y)), key=y.__getitem__)
-    rebound = max(y[i_min:]) - y[i_min]
+    i_apex = max(range(i_min, len(y)), key=y.__getitem__)
+    rebound = y[i_apex] - y[i_min]
     vy = [float(r["velocity_y"]) for r in rows]
     i_fast = min(range(len(vy)), key=vy.__getitem__)
     reversal = next((ti for ti, v in zip(t[i_fast:], vy[i_fast:]) if v >= 0.0), None) if vy[i_fast] < 0 else None
@@ -68,6 +71,8 @@ def contact_metrics(rows: Sequence[dict[str, Any]], h_contact: float) -> dict[st
         "lowest_centroid_y": y[i_min],
         "lowest_time": t[i_min],
         "rebound_height": rebound,
+        "rebound_apex_y": y[i_apex],
+        "rebound_apex_time": t[i_apex],
         "max_fall_speed": -vy[i_fast],
         "max_fall_speed_time": t[i_fast],
         "reversal_time": reversal,
@@ -239,7 +244,7 @@ def write_outputs(out: Path, table: list[dict[str, Any]]) -> None:
 
 #: the observables whose convergence in ε the study reports
 CONVERGENCE_KEYS = ("max_fall_speed", "reversal_time", "lowest_centroid_y", "min_gap", "rebound_height",
-                    "final_centroid_y")  # fmt: skip
+                    "rebound_apex_y", "final_centroid_y")  # fmt: skip
 
 
 def eps_convergence(table: Sequence[dict[str, Any]], keys: Sequence[str] = CONVERGENCE_KEYS) -> list[dict[str, Any]]:
