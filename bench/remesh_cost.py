@@ -1,15 +1,16 @@
-"""Cost of carrying the fields to a new mesh at a remesh: the nodal transfer of
-:mod:`diffuse_fsi.remesh` (the owned nodes located once per node set) against DOLFINx's
-non-matching interpolation (the interpolation points of every cell, located once per
-element type), on the meshes of a case.
+"""Cost of the parts of a remesh on the meshes of a case: the mesh, the problem built
+on it with and without the compiled forms of the first mesh (``FormCache``), and the
+transfer of the fields, by the nodal transfer of :mod:`diffuse_fsi.remesh` (the owned
+nodes located once per node set) and by DOLFINx's non-matching interpolation (the
+interpolation points of every cell, located once per element type).
 
-    .venv/bin/python bench/transfer_cost.py [--case falling-ball-case1] [--preset medium] [--shift 0.006]
-    .venv/bin/mpiexec -n 2 .venv/bin/python bench/transfer_cost.py
+    .venv/bin/python bench/remesh_cost.py [--case falling-ball-case1] [--preset medium] [--shift 0.006]
+    .venv/bin/mpiexec -n 2 .venv/bin/python bench/remesh_cost.py
 
 The old mesh is the case's initial one, the new one is refined around the interface
-points moved down by ``--shift``. Both methods carry levels n and n−1 of φ, m, v, p and
-B; the script prints their times (the slower rank's) and the largest difference of the
-results. Nothing here is a test; run it on an idle machine.
+points moved down by ``--shift``. Both transfers carry levels n and n−1 of φ, m, v, p and
+B; the script prints the times (the slower rank's) and the largest difference of the
+two transfers' results. Nothing here is a test; run it on an idle machine.
 """
 
 from __future__ import annotations
@@ -17,9 +18,10 @@ from __future__ import annotations
 import argparse
 import time
 
+from mpi4py import MPI  # noqa: I001  (MPI before dolfinx: it loads the MPI library)
+
 import dolfinx.fem as fem
 import numpy as np
-from mpi4py import MPI
 
 from diffuse_fsi import remesh
 from diffuse_fsi.cases import adapted_mesh, build_problem, builtin_case_files
@@ -90,11 +92,20 @@ def main() -> None:
     old = build_problem(case, comm)
     points = remesh.interface_points(old)
     points[:, 1] -= args.shift
-    new = build_problem(case, comm, msh=adapted_mesh(case, points, comm))
+    t0 = time.perf_counter()
+    msh = adapted_mesh(case, points, comm)
+    t_mesh = comm.allreduce(time.perf_counter() - t0, op=MPI.MAX)
+    builds = {}
+    for label, cache in (("compiled afresh", None), ("compiled forms reused", old.form_cache)):
+        comm.Barrier()
+        t0 = time.perf_counter()
+        new = build_problem(case, comm, msh=msh, form_cache=cache)
+        builds[label] = comm.allreduce(time.perf_counter() - t0, op=MPI.MAX)
     sources = _sources(old)
     cells = [p.mesh.topology.index_map(p.mesh.topology.dim).size_global for p in (old, new)]
     if comm.rank == 0:
         print(f"{args.case} {args.preset or ''}: {cells[0]} -> {cells[1]} cells, {comm.size} rank(s)")
+        print(f"  mesh {t_mesh:.2f} s; build: " + ", ".join(f"{k} {v:.2f} s" for k, v in builds.items()))
     for _ in range(args.repeat):
         times, results = {}, {}
         for name, method in (("non-matching", nonmatching), ("nodal", nodal)):
@@ -105,7 +116,7 @@ def main() -> None:
         diff = max(float(np.abs(a - b).max(initial=0.0)) for a, b in zip(results["nodal"], results["non-matching"]))
         diff = comm.allreduce(diff, op=MPI.MAX)
         if comm.rank == 0:
-            print(f"  non-matching {times['non-matching']:.2f} s, nodal {times['nodal']:.2f} s "
+            print(f"  transfer: non-matching {times['non-matching']:.2f} s, nodal {times['nodal']:.2f} s "
                   f"({times['non-matching'] / times['nodal']:.2f}x), largest difference {diff:.1e}")  # fmt: skip
 
 
