@@ -26,6 +26,7 @@ VARIANTS: dict[str, dict[str, object]] = {
     "BLR 1e-8": {"mat_mumps_icntl_35": 2, "mat_mumps_cntl_7": 1e-8},
     "BLR 1e-6": {"mat_mumps_icntl_35": 2, "mat_mumps_cntl_7": 1e-6},
     "no scaling": {"mat_mumps_icntl_8": 0},
+    "no MC64": {"mat_mumps_icntl_6": 0},
     "PETSc LU (nd)": {"pc_factor_mat_solver_type": "petsc", "pc_factor_mat_ordering_type": "nd"},
 }
 
