@@ -90,8 +90,8 @@ class FormCache:
 
     The data of a call (``data``: the forms or expressions the made forms are built
     from) is matched to that of the first call by the order of creation of its
-    coefficients and constants, and checked element by element and shape by shape;
-    data that does not match is compiled afresh under the same key.
+    coefficients and constants, and checked element by element (and name by name) and
+    shape by shape; data that does not match is compiled afresh under the same key.
     """
 
     def __init__(self, comm: Any, jit_options: dict[str, Any] | None = None) -> None:
@@ -153,8 +153,7 @@ class _CompiledEntry:
         self, comm: Any, forms: dict[str, Any], coefficients: list[Any], constants: list[Any],
         jit_options: dict[str, Any] | None,
     ) -> None:  # fmt: skip
-        self.elements = [c.ufl_element() for c in coefficients]
-        self.shapes = [k.ufl_shape for k in constants]
+        self.signature = _data_signature(coefficients, constants)
         # placeholders: the compiled forms keep no reference to this mesh's data
         self.coefficients = [ufl.Coefficient(_abstract_space(c.ufl_function_space())) for c in coefficients]
         self.constants = [ufl.Constant(k.ufl_domain(), shape=k.ufl_shape) for k in constants]
@@ -167,10 +166,7 @@ class _CompiledEntry:
         self.compiled = {name: fem.compile_form(comm, f, jit_options=jit_options) for name, f in self.forms.items()}
 
     def matches(self, coefficients: list[Any], constants: list[Any]) -> bool:
-        return (
-            [c.ufl_element() for c in coefficients] == self.elements
-            and [k.ufl_shape for k in constants] == self.shapes
-        )
+        return _data_signature(coefficients, constants) == self.signature
 
     def bind(self, coefficients: list[Any], constants: list[Any], arguments: dict[int, Any]) -> dict[str, fem.Form]:
         """The compiled forms bound to this call's data."""
@@ -185,6 +181,12 @@ class _CompiledEntry:
                 {c: cmap[c] for c in f.coefficients()}, {k: kmap[k] for k in f.constants()},
             )  # fmt: skip
         return out
+
+
+def _data_signature(coefficients: list[Any], constants: list[Any]) -> tuple[list[Any], list[Any]]:
+    """What a call's data must share with the first call's, in order: each coefficient's
+    element and name, each constant's shape."""
+    return ([(c.ufl_element(), getattr(c, "name", None)) for c in coefficients], [k.ufl_shape for k in constants])
 
 
 def _abstract_space(V: Any) -> ufl.FunctionSpace:

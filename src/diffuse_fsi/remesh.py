@@ -135,19 +135,20 @@ class NodeLocation:
         self.order = np.argsort(src, kind="stable")
 
     def permutation(self, V_to: fem.FunctionSpace) -> np.ndarray | None:
-        """``perm`` with node ``perm[k]`` of ``V_to`` at located point k (None: the
-        owned nodes of ``V_to`` are other points)."""
+        """``perm`` with node ``perm[k]`` of ``V_to`` at located point k, or None (on
+        every rank alike) if on some rank the owned nodes of ``V_to`` are other points."""
         x = owned_nodes(V_to)
-        if x.shape != self.x.shape:
-            return None
-        if np.array_equal(x, self.x):
-            return np.arange(len(x))
-        mine, theirs = np.lexsort(self.x.T[::-1]), np.lexsort(x.T[::-1])
-        if not np.array_equal(x[theirs], self.x[mine]):
-            return None
-        perm = np.empty(len(x), dtype=np.int64)
-        perm[mine] = theirs
-        return perm
+        perm = None
+        if x.shape == self.x.shape:
+            if np.array_equal(x, self.x):
+                perm = np.arange(len(x))
+            else:
+                mine, theirs = np.lexsort(self.x.T[::-1]), np.lexsort(x.T[::-1])
+                if np.array_equal(x[theirs], self.x[mine]):
+                    perm = np.empty(len(x), dtype=np.int64)
+                    perm[mine] = theirs
+        # a new location is collective: decide together
+        return perm if self.comm.allreduce(perm is not None, op=MPI.LAND) else None
 
     def values(self, src: fem.Function) -> np.ndarray:
         """``src`` at the located points, shape (owned nodes, value size), in the
