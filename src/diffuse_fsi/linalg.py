@@ -82,7 +82,8 @@ class FormCache:
     A problem rebuilt on a new mesh (a remesh) writes the same UFL forms over new
     functions, constants and spaces. The first time a key is seen its forms are
     made, rewritten over placeholder coefficients, constants and arguments (so that
-    the cache keeps no mesh and no field alive) and compiled
+    the cache keeps no field alive; the UFL domain of the first mesh, which refers to
+    that mesh's topology and geometry, stays) and compiled
     (``fem.compile_form``); every time, :func:`fem.create_form` binds the compiled forms
     to the data at hand. A rebuild then skips UFL's processing of the forms (the
     splitting into ``lhs``/``rhs``, derivative expansion, signatures and the JIT
@@ -154,7 +155,7 @@ class _CompiledEntry:
         jit_options: dict[str, Any] | None,
     ) -> None:  # fmt: skip
         self.signature = _data_signature(coefficients, constants)
-        # placeholders: the compiled forms keep no reference to this mesh's data
+        # placeholders: the compiled forms keep no reference to this problem's fields
         self.coefficients = [ufl.Coefficient(_abstract_space(c.ufl_function_space())) for c in coefficients]
         self.constants = [ufl.Constant(k.ufl_domain(), shape=k.ufl_shape) for k in constants]
         mapping: dict[Any, Any] = dict(zip(coefficients, self.coefficients, strict=True))
@@ -190,7 +191,7 @@ def _data_signature(coefficients: list[Any], constants: list[Any]) -> tuple[list
 
 
 def _abstract_space(V: Any) -> ufl.FunctionSpace:
-    """A UFL function space with the element and domain of ``V`` and no mesh data."""
+    """A UFL function space with the element and domain of ``V`` and no dof data."""
     return ufl.FunctionSpace(V.mesh.ufl_domain(), V.ufl_element())
 
 
