@@ -65,17 +65,8 @@ def nodal(old, new, sources) -> list[np.ndarray]:
     out = []
     for space, src in sources:
         V_to = getattr(new, space)
-        interpolate = None
-        for location in located:
-            perm = location.permutation(V_to)
-            if perm is not None:
-                interpolate = remesh._Interpolator(V_to, location, perm)
-                break
-        if interpolate is None:
-            located.append(remesh.NodeLocation(V_to, old.mesh))
-            interpolate = remesh._Interpolator(V_to, located[-1], np.arange(len(located[-1].x)))
         dst = fem.Function(V_to)
-        interpolate(dst, src)
+        remesh.nodal_interpolator(V_to, old.mesh, located)(dst, src)
         out.append(dst.x.array.copy())
     return out
 

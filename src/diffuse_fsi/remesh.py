@@ -206,6 +206,17 @@ class _Interpolator:
         dst.x.scatter_forward()
 
 
+def nodal_interpolator(V_to: fem.FunctionSpace, mesh_from: Any, located: list[NodeLocation]) -> _Interpolator:
+    """The nodal interpolation onto ``V_to`` from ``mesh_from``, through a location in
+    ``located`` on the same nodes, or a new one (appended)."""
+    for location in located:
+        perm = location.permutation(V_to)
+        if perm is not None:
+            return _Interpolator(V_to, location, perm)
+    located.append(NodeLocation(V_to, mesh_from))
+    return _Interpolator(V_to, located[-1], np.arange(len(located[-1].x)))
+
+
 def transfer(old: Any, new: Any) -> dict[str, float]:
     """Carry levels n and n−1 of every field from problem ``old`` to problem ``new``
     (on another mesh), restore ∫φ on both levels, copy the scheme's state.
@@ -219,12 +230,7 @@ def transfer(old: Any, new: Any) -> dict[str, float]:
     located: list[NodeLocation] = []
 
     def interpolator(V_to: fem.FunctionSpace, V_from: fem.FunctionSpace) -> _Interpolator:
-        for location in located:
-            perm = location.permutation(V_to)
-            if perm is not None:
-                return _Interpolator(V_to, location, perm)
-        located.append(NodeLocation(V_to, V_from.mesh))
-        return _Interpolator(V_to, located[-1], np.arange(len(located[-1].x)))
+        return nodal_interpolator(V_to, V_from.mesh, located)
 
     for group, map_name, space in fields:
         interpolate = interpolator(getattr(new, space), getattr(old, space))
